@@ -1,0 +1,124 @@
+"""The plant interface shared by every robot model (Eq. 1).
+
+    M(q) q̈ + C(q, q̇) q̇ + G(q) + f(q̇) + d_ext = u
+
+A ``Plant`` holds the static structure of a robot (its functions and joint names); the numbers a
+user may vary, vmap over or differentiate (masses, inertias, friction) live in a separate
+parameter pytree (a NamedTuple of arrays), so the true plant and the nominal model of the SMC are
+the same ``Plant`` with two parameter sets.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+Params = Any
+
+
+def viscous_coulomb(b, Fc, v_s, qd):
+    """Friction f(q̇) = b ⊙ q̇ + F_c ⊙ tanh(q̇ / v_s) (N·m or N); tanh smooths sgn at speed v_s."""
+    return b * qd + Fc * jnp.tanh(qd / v_s)
+
+
+@dataclass(frozen=True)
+class Plant:
+    """Static description of a robot; every function takes the parameter pytree first.
+
+    mass_matrix(p, q) -> (n, n); coriolis(p, q, q̇) -> (n, n) in the Christoffel form (Eq. 16);
+    gravity(p, q) -> (n,); friction(p, q̇) -> (n,); forward_kinematics(q) -> (m,) Cartesian
+    end-effector position in m (or None); inverse_kinematics(x) -> (n,) (or None).
+    """
+
+    name: str
+    joint_names: tuple[str, ...]
+    joint_units: tuple[str, ...]
+    mass_matrix: Callable
+    coriolis: Callable
+    gravity: Callable
+    friction: Callable
+    default_params: Callable[[], Params]
+    forward_kinematics: Callable | None = None
+    inverse_kinematics: Callable | None = None
+
+    @property
+    def n_dof(self) -> int:
+        return len(self.joint_names)
+
+    def bias(self, p, q, qd):
+        """C(q, q̇) q̇ + G(q), shape (n,)."""
+        return self.coriolis(p, q, qd) @ qd + self.gravity(p, q)
+
+    def acceleration(self, p, q, qd, u):
+        """q̈ = M(q)⁻¹ (u − C q̇ − G − f(q̇)), shape (n,); u includes any external torque."""
+        rhs = u - self.bias(p, q, qd) - self.friction(p, qd)
+        return solve_spd(self.mass_matrix(p, q), rhs)
+
+
+def solve_spd(A, b):
+    """x = A⁻¹ b for a small symmetric positive definite A (n, n), by an unrolled Cholesky.
+
+    Elementwise operations only, so XLA fuses them into the step (a LAPACK call per substep
+    costs more than the whole step for n ≤ 8).
+    """
+    n = A.shape[-1]
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        d = A[j, j] - sum(L[j][k] * L[j][k] for k in range(j))
+        L[j][j] = jnp.sqrt(d)
+        for i in range(j + 1, n):
+            L[i][j] = (A[i, j] - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
+    y = [None] * n
+    for i in range(n):
+        y[i] = (b[i] - sum(L[i][k] * y[k] for k in range(i))) / L[i][i]
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum(L[k][i] * x[k] for k in range(i + 1, n))) / L[i][i]
+    return jnp.stack(x)
+
+
+def christoffel_coriolis(mass_matrix: Callable) -> Callable:
+    """C(q, q̇) from M(q) by autodiff (Eq. 16): C_ij = ½ Σ_k (∂M_ij/∂q_k + ∂M_ik/∂q_j − ∂M_jk/∂q_i) q̇_k.
+
+    With this C, Ṁ − 2C is skew-symmetric (Condition 2).
+    """
+
+    def coriolis(p, q, qd):
+        dM = jax.jacfwd(lambda x: mass_matrix(p, x))(q)  # dM[i, j, k] = ∂M_ij/∂q_k
+        return 0.5 * (
+            jnp.einsum("ijk,k->ij", dM, qd)
+            + jnp.einsum("ikj,k->ij", dM, qd)
+            - jnp.einsum("jki,k->ij", dM, qd)
+        )
+
+    return coriolis
+
+
+def lagrangian_plant(
+    name: str,
+    joint_names: tuple[str, ...],
+    joint_units: tuple[str, ...],
+    mass_matrix: Callable,
+    potential: Callable,
+    friction: Callable,
+    default_params: Callable[[], Params],
+    forward_kinematics: Callable | None = None,
+    inverse_kinematics: Callable | None = None,
+) -> Plant:
+    """A plant from a user's M(q) and potential energy U(q): C by Christoffel symbols, G = ∇U."""
+    return Plant(
+        name=name,
+        joint_names=joint_names,
+        joint_units=joint_units,
+        mass_matrix=mass_matrix,
+        coriolis=christoffel_coriolis(mass_matrix),
+        gravity=jax.grad(potential, argnums=1),
+        friction=friction,
+        default_params=default_params,
+        forward_kinematics=forward_kinematics,
+        inverse_kinematics=inverse_kinematics,
+    )

@@ -1,0 +1,347 @@
+"""The closed loop: plant, sensor, sliding surface, controller and learning, scanned over time.
+
+``simulate`` is a pure function of static structure (``Experiment``) and traced pytrees
+(gains, plant parameters, nominal model, disturbance, key). Time is three nested
+``lax.scan``s: periods → blocks of R learning steps → learning steps, with the a inner (feedback)
+steps between two learning instants unrolled. The algorithm, step by step, is
+``docs/closed_loop.md``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from smrlc_jax import trajectory as traj
+from smrlc_jax.control import feedback
+from smrlc_jax.control.learning import LearningLaw, Layout, block_layout, dense_layout, layout, tables
+from smrlc_jax.control.sliding import REACHING
+from smrlc_jax.disturbance import NO_DISTURBANCE, Disturbance
+from smrlc_jax.gains import Gains
+from smrlc_jax.plants.base import Plant
+from smrlc_jax.plants.integrate import INTEGRATORS
+from smrlc_jax.plants.integrate import step as plant_step
+
+DTYPES = ("float32", "float64")
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """Static structure of a simulation (hashable; changing it recompiles).
+
+    dt: inner step Δt (s); substeps: integrator substeps per Δt; a: learning every a steps;
+    periods: number of periods P; controller: 'pd' | 'smc' | 'smrlc'; reaching: 'sign' |
+    'boundary'; smc_scaling: 'literal' | 'normalized'; delay: one-sample torque delay;
+    banded: use the banded coefficient window when the law allows it (else dense, the
+    reference); trace: also return full-rate traces; remat: checkpoint each block (less memory
+    for gradients); divergence_threshold: |e| (rad or m) beyond which a run counts as diverged.
+    """
+
+    plant: Plant
+    path: object
+    dt: float = 1e-3
+    substeps: int = 4
+    integrator: str = "semi_implicit_euler"
+    a: int = 5
+    periods: int = 10
+    controller: str = "smrlc"
+    learning: LearningLaw = field(default_factory=LearningLaw)
+    reaching: str = "sign"
+    smc_scaling: str = "literal"
+    delay: bool = True
+    dtype: str = "float32"
+    banded: bool = True
+    trace: bool = False
+    remat: bool = False
+    divergence_threshold: float = 10.0
+
+    @property
+    def T(self) -> float:
+        return float(self.path.T)
+
+    @property
+    def steps_per_period(self) -> int:
+        return traj.steps_per_period(self.T, self.dt)
+
+    @property
+    def n_tau(self) -> int:
+        return self.steps_per_period // self.a
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` with the key and what is allowed, before any compute."""
+        S = self.steps_per_period
+        checks = [
+            (isinstance(self.a, int) and self.a >= 1, f"a = {self.a} must be an integer ≥ 1"),
+            (
+                S % self.a == 0,
+                f"a = {self.a} does not divide the {S} steps per period; choose a divisor of {S}",
+            ),
+            (self.substeps >= 1, f"substeps = {self.substeps} must be an integer ≥ 1"),
+            (self.periods >= 1, f"periods = {self.periods} must be an integer ≥ 1"),
+            (self.integrator in INTEGRATORS, f"integrator = {self.integrator!r}; allowed: {list(INTEGRATORS)}"),
+            (self.controller in feedback.CONTROLLERS, f"controller = {self.controller!r}; allowed: {list(feedback.CONTROLLERS)}"),
+            (self.reaching in REACHING, f"reaching = {self.reaching!r}; allowed: {list(REACHING)}"),
+            (self.smc_scaling in feedback.SMC_SCALINGS, f"smc_scaling = {self.smc_scaling!r}; allowed: {list(feedback.SMC_SCALINGS)}"),
+            (self.dtype in DTYPES, f"dtype = {self.dtype!r}; allowed: {list(DTYPES)}"),
+            (self.learning.N >= 2, f"N = {self.learning.N} must be ≥ 2"),
+            (
+                np.isfinite(self.learning.kernel_slope) and self.learning.kernel_slope > 0,
+                f"kernel_slope = {self.learning.kernel_slope} must be finite and > 0 (1/s)",
+            ),
+            (
+                self.learning.kernel_span <= self.T,
+                f"kernel_span = {self.learning.kernel_span} s is longer than the period T = {self.T} s",
+            ),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise ValueError(msg)
+        if self.dtype == "float64" and not jax.config.jax_enable_x64:
+            raise ValueError(
+                "dtype = 'float64' needs jax_enable_x64: call jax.config.update('jax_enable_x64', True) "
+                "first (the smrlc command does this for you)"
+            )
+
+    def learning_layout(self) -> Layout:
+        if self.controller != "smrlc":
+            R, nb = block_layout(self.n_tau, 1)
+            empty = np.zeros((R, 1))
+            return Layout(R=R, n_blocks=nb, B=1, h=0, shift=0, u_loc=empty, w_loc=empty)
+        U, W = tables(self.learning, self.T, self.dt, self.a)
+        return layout(U, W) if self.banded else dense_layout(U, W)
+
+
+class Metrics(NamedTuple):
+    """Per-period metrics, leading axis P. Joint quantities in SI (rad or m, N·m or N)."""
+
+    max_abs_error: jnp.ndarray  # (P, n)
+    rms_error: jnp.ndarray  # (P, n)
+    rms_s: jnp.ndarray  # (P, n)
+    max_abs_torque: jnp.ndarray  # (P, n)
+    ee_max_error: jnp.ndarray  # (P,) end-effector position error (m); NaN without FK
+
+
+class Trace(NamedTuple):
+    """Full-rate traces at t_k (shape (P, S, n)), only with ``Experiment.trace``."""
+
+    q: jnp.ndarray
+    e: jnp.ndarray
+    s: jnp.ndarray
+    u: jnp.ndarray
+    w_hat: jnp.ndarray
+
+
+class SimResult(NamedTuple):
+    metrics: Metrics
+    diverged: jnp.ndarray  # () bool: non-finite state or |e| beyond the threshold
+    coeffs: jnp.ndarray  # (M, n) learned coefficients at the end (zeros (1, n) without learning)
+    trace: Trace | None
+
+
+class _Carry(NamedTuple):
+    q: jnp.ndarray
+    qd: jnp.ndarray
+    e_prev: jnp.ndarray
+    xi: jnp.ndarray
+    u_prev: jnp.ndarray
+    S_acc: jnp.ndarray
+    w_hat: jnp.ndarray
+
+
+class _Acc(NamedTuple):
+    max_e: jnp.ndarray
+    sum_e2: jnp.ndarray
+    sum_s2: jnp.ndarray
+    max_u: jnp.ndarray
+    max_ee: jnp.ndarray
+
+
+def _reference_tables(exp: Experiment, dtype):
+    ref = traj.reference(exp.path, exp.plant, exp.dt)
+    fk = exp.plant.forward_kinematics
+    if fk is not None:
+        with jax.enable_x64(True), jax.ensure_compile_time_eval():
+            p_d = np.asarray(jax.vmap(fk)(jnp.asarray(ref.q)))
+    else:
+        p_d = np.zeros((ref.q.shape[0], 1))
+    return ref, p_d
+
+
+def simulate(
+    exp: Experiment,
+    gains: Gains,
+    plant_params,
+    nominal_params=None,
+    disturbance: Disturbance | None = None,
+    key: jax.Array | None = None,
+    init_coeffs: jnp.ndarray | None = None,
+) -> SimResult:
+    """Run ``exp.periods`` periods of the closed loop; pure and jit-able (``exp`` static).
+
+    gains: ``Gains`` with (n,) leaves; plant_params: the true plant's parameter pytree;
+    nominal_params: the SMC's model (defaults to the true parameters: a perfect model);
+    disturbance: ``Disturbance`` (default none); key: a ``jax.random`` key, needed when the
+    disturbance draws noise; init_coeffs: (M, n) learned coefficients to start from (zeros).
+    """
+    dtype = jnp.dtype(exp.dtype)
+    cast = lambda tree: jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), tree)
+    plant = exp.plant
+    n = plant.n_dof
+    gains = cast(gains)
+    params = cast(plant_params)
+    nominal = params if nominal_params is None else cast(nominal_params)
+    dist = cast(NO_DISTURBANCE if disturbance is None else disturbance)
+    if dist.needs_key and key is None:
+        raise ValueError("this disturbance draws noise: pass key=jax.random.key(seed)")
+    if key is None:
+        key = jax.random.key(0)
+
+    ref, p_d = _reference_tables(exp, dtype)
+    S, a, dt, P = exp.steps_per_period, exp.a, exp.dt, exp.periods
+    lay = exp.learning_layout()
+    R, nb, B = lay.R, lay.n_blocks, lay.B
+    M = (lay.u_loc.shape[1] if not lay.banded else None) if exp.controller == "smrlc" else 1
+    if exp.controller == "smrlc" and lay.banded:
+        M = tables(exp.learning, exp.T, exp.dt, exp.a)[0].shape[1]
+
+    def blocks(x):  # (S, ...) -> (nb, R, a, ...)
+        return jnp.asarray(np.reshape(x, (nb, R, a) + x.shape[1:]), dtype)
+
+    t_in = np.arange(S) * dt
+    xs_ref = dict(q=blocks(ref.q), qd=blocks(ref.qd), qdd=blocks(ref.qdd), p=blocks(p_d), t=blocks(t_in))
+    if dist.periodic_cos is not None:
+        H = dist.periodic_cos.shape[0]
+        w = 2 * np.pi * np.arange(1, H + 1) / exp.T
+        xs_ref["cos"] = blocks(np.cos(np.outer(t_in, w)))
+        xs_ref["sin"] = blocks(np.sin(np.outer(t_in, w)))
+    u_loc = jnp.asarray(lay.u_loc, dtype)
+    w_loc = jnp.asarray(lay.w_loc, dtype)
+    has_fk = plant.forward_kinematics is not None
+    ctrl = exp.controller
+
+    def measure(q, noise):
+        qm = q
+        if dist.meas_noise_std is not None:
+            qm = qm + dist.meas_noise_std * noise
+        if dist.quantization is not None:
+            qm = jnp.round(qm / dist.quantization) * dist.quantization
+        return qm
+
+    def inner(c: _Carry, acc: _Acc, window, x, i, learn_now, r, t_off, noises):
+        q_d, qd_d, qdd_d, p_dk = x["q"][i], x["qd"][i], x["qdd"][i], x["p"][i]
+        qm = measure(c.q, noises[0][i] if noises[0] is not None else None)
+        e = qm - q_d
+        xi = c.xi + e * dt
+        s, e_dot = (e - c.e_prev) / dt + gains.Lambda * e + gains.Gamma * xi, (e - c.e_prev) / dt
+        S_acc, w_hat = c.S_acc + s * dt, c.w_hat
+        if learn_now:
+            window = window - gains.K_L * u_loc[r][:, None] * S_acc[None, :]
+            w_hat = w_loc[r] @ window
+            S_acc = jnp.zeros_like(S_acc)
+        if ctrl == "pd":
+            u_cmd = feedback.pd(gains, e, e_dot)
+        elif ctrl == "smc":
+            qd_m = qd_d + e_dot
+            u_cmd = feedback.smc(plant, nominal, gains, qm, qd_m, s, e, e_dot, qdd_d, exp.reaching, exp.smc_scaling)
+        else:
+            u_cmd = feedback.smrlc(gains, s, w_hat, exp.reaching)
+        u = c.u_prev if exp.delay else u_cmd
+        d_ext = jnp.zeros_like(u)
+        if dist.periodic_cos is not None:
+            d_ext = d_ext + x["cos"][i] @ dist.periodic_cos + x["sin"][i] @ dist.periodic_sin
+        if dist.torque_noise_std is not None:
+            d_ext = d_ext + dist.torque_noise_std * noises[1][i]
+        if dist.step_times is not None:
+            on = (t_off + x["t"][i]) >= dist.step_times  # (J,)
+            d_ext = d_ext + on.astype(dtype) @ dist.step_torques
+        ee = jnp.linalg.norm(plant.forward_kinematics(qm) - p_dk) if has_fk else jnp.zeros((), dtype)
+        acc = _Acc(
+            max_e=jnp.maximum(acc.max_e, jnp.abs(e)),
+            sum_e2=acc.sum_e2 + e * e,
+            sum_s2=acc.sum_s2 + s * s,
+            max_u=jnp.maximum(acc.max_u, jnp.abs(u)),
+            max_ee=jnp.maximum(acc.max_ee, ee),
+        )
+        q_new, qd_new = plant_step(plant, params, c.q, c.qd, u - d_ext, dt, exp.substeps, exp.integrator)
+        c = _Carry(q_new, qd_new, e, xi, u_cmd, S_acc, w_hat)
+        rec = (qm, e, s, u, w_hat) if exp.trace else None
+        return c, acc, window, rec
+
+    def learning_step(state, xs_r, t_off, key_b):
+        c, acc, window = state
+        x, r, n_r = xs_r
+        noises = (n_r[0], n_r[1])
+        recs = []
+        for i in range(a):
+            c, acc, window, rec = inner(c, acc, window, x, i, ctrl == "smrlc" and i == 0, r, t_off, noises)
+            recs.append(rec)
+        out = jax.tree_util.tree_map(lambda *z: jnp.stack(z), *recs) if exp.trace else None
+        return (c, acc, window), out
+
+    def block(state, xs_b):
+        c, acc, C_rot, t_off, kp = state
+        x_b, j = xs_b
+        kb = jax.random.fold_in(kp, j)
+        k1, k2 = jax.random.split(kb)
+        mn = jax.random.normal(k1, (R, a, n), dtype) if dist.meas_noise_std is not None else None
+        tn = jax.random.normal(k2, (R, a, n), dtype) if dist.torque_noise_std is not None else None
+        window = C_rot[:B]
+
+        def body(st, xr):
+            x_r, r, mn_r, tn_r = xr
+            return learning_step(st, (x_r, r, (mn_r, tn_r)), t_off, kb)
+
+        (c, acc, window), out = jax.lax.scan(
+            body, (c, acc, window), (x_b, jnp.arange(R), mn, tn)
+        )
+        C_rot = C_rot.at[:B].set(window)
+        if lay.shift:
+            C_rot = jnp.roll(C_rot, -lay.shift, axis=0)
+        return (c, acc, C_rot, t_off, kp), out
+
+    block_fn = jax.checkpoint(block) if exp.remat else block
+
+    def period(state, p):
+        c, C_rot = state
+        zeros = jnp.zeros((n,), dtype)
+        acc = _Acc(zeros, zeros, zeros, zeros, jnp.zeros((), dtype))
+        t_off = jnp.asarray(p * exp.T, dtype)
+        kp = jax.random.fold_in(key, p)
+        (c, acc, C_rot, _, _), out = jax.lax.scan(
+            block_fn, (c, acc, C_rot, t_off, kp), (xs_ref, jnp.arange(nb))
+        )
+        met = Metrics(
+            max_abs_error=acc.max_e,
+            rms_error=jnp.sqrt(acc.sum_e2 / S),
+            rms_s=jnp.sqrt(acc.sum_s2 / S),
+            max_abs_torque=acc.max_u,
+            ee_max_error=acc.max_ee if has_fk else jnp.full((), jnp.nan, dtype),
+        )
+        if out is not None:
+            out = jax.tree_util.tree_map(lambda z: z.reshape((S,) + z.shape[4:]), out)
+        return (c, C_rot), (met, out)
+
+    q0 = jnp.asarray(ref.q[0], dtype)
+    if dist.q0_offset is not None:
+        q0 = q0 + dist.q0_offset
+    qd0 = jnp.asarray(ref.qd[0], dtype)
+    e0 = measure(q0, None) - jnp.asarray(ref.q[0], dtype)
+    zeros = jnp.zeros((n,), dtype)
+    c0 = _Carry(q=q0, qd=qd0, e_prev=e0, xi=zeros, u_prev=zeros, S_acc=zeros, w_hat=zeros)
+    M_coef = M if ctrl == "smrlc" else 1
+    C0 = jnp.zeros((M_coef, n), dtype) if init_coeffs is None else jnp.asarray(init_coeffs, dtype)
+    C_rot0 = jnp.roll(C0, lay.h, axis=0) if lay.h else C0
+    (c_end, C_rot), (met, out) = jax.lax.scan(period, (c0, C_rot0), jnp.arange(P))
+    coeffs = jnp.roll(C_rot, -lay.h, axis=0) if lay.h else C_rot
+    finite = jnp.all(jnp.isfinite(met.max_abs_error)) & jnp.all(jnp.isfinite(c_end.q)) & jnp.all(jnp.isfinite(c_end.qd))
+    diverged = ~finite | jnp.any(met.max_abs_error > exp.divergence_threshold)
+    trace = Trace(*out) if exp.trace else None
+    return SimResult(metrics=met, diverged=diverged, coeffs=coeffs, trace=trace)
+
+
+simulate_jit = jax.jit(simulate, static_argnums=0)
+"""``simulate`` compiled once per ``Experiment`` (gains, parameters and disturbances are traced)."""
