@@ -1,0 +1,162 @@
+"""The ``smrlc`` command. Exit codes: 0 success, 2 bad input, 1 internal error (with a log)."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+import tempfile
+import time
+import traceback
+from pathlib import Path
+
+from smrlc_jax.config import ConfigError
+from smrlc_jax.results import OutputExistsError
+
+
+class UsageError(Exception):
+    """Bad input found by the CLI itself."""
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", help="experiment TOML (default: the embedded rtz_circle.toml)")
+    p.add_argument("--periods", type=int, help="number of periods (overrides the config)")
+    p.add_argument("--dtype", choices=["float32", "float64"], help="floating-point precision")
+    p.add_argument("--force", action="store_true", help="replace existing results")
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="smrlc", description="Sliding-mode repetitive learning control (Liu & Lee 2000) in JAX."
+    )
+    sub = ap.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("simulate", help="run one closed-loop simulation, print per-period errors")
+    _add_common(p)
+    p.add_argument("--controller", help="pd | smc | smrlc")
+    p.add_argument("--learning", help="learning law: nodal | messner | direct")
+    p.add_argument("--reaching", help="sign | boundary")
+    p.add_argument("--smc-scaling", help="literal | normalized")
+    p.add_argument("--out", help="JSON results file (default results/simulate/<name>_<controller>.json)")
+    for name, (module, help_) in PLUGINS.items():
+        mod = importlib.import_module(module)
+        sp = sub.add_parser(name, help=help_)
+        mod.add_arguments(sp)
+    return ap
+
+
+def _overrides(args) -> dict:
+    ov = {"experiment": {}, "learning": {}, "controller": {}}
+    if getattr(args, "periods", None) is not None:
+        ov["experiment"]["periods"] = args.periods
+    if getattr(args, "dtype", None):
+        ov["experiment"]["dtype"] = args.dtype
+    if getattr(args, "controller", None):
+        ov["experiment"]["controller"] = args.controller
+    if getattr(args, "learning", None):
+        ov["learning"]["law"] = args.learning
+    if getattr(args, "reaching", None):
+        ov["controller"]["reaching"] = args.reaching
+    if getattr(args, "smc_scaling", None):
+        ov["controller"]["smc_scaling"] = args.smc_scaling
+    return ov
+
+
+def load_config(args):
+    import jax
+
+    from smrlc_jax import config
+
+    cfg = config.load(args.config, **_overrides(args))
+    if cfg.experiment.dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+    return cfg
+
+
+def format_table(rec: dict) -> str:
+    """Per-period table of a simulate record; stops at the first non-finite period."""
+    pp = rec["per_period"]
+    names = rec["joint_names"]
+    units = rec["joint_units"]
+    head = ["period"] + (["ee max [mm]"] if "ee_max_error_mm" in pp else [])
+    head += [f"max|e_{n}| [{'mrad' if u == 'rad' else 'mm'}]" for n, u in zip(names, units, strict=True)]
+    head += [f"max|u_{n}|" for n in names]
+    lines = ["  ".join(f"{h:>14}" for h in head)]
+    for p in range(rec["periods"]):
+        row = [pp["max_abs_error"][p], pp["max_abs_torque"][p]]
+        ee = pp.get("ee_max_error_mm", [0.0] * rec["periods"])[p]
+        if ee is None or any(v is None for r in row for v in r):
+            lines.append(f"{p + 1:>14}  diverged: non-finite or beyond the threshold from here on")
+            break
+        cells = [f"{p + 1:>14}"] + ([f"{ee:14.4f}"] if "ee_max_error_mm" in pp else [])
+        cells += [f"{1e3 * v:14.4f}" for v in row[0]] + [f"{v:14.3f}" for v in row[1]]
+        lines.append("  ".join(cells))
+    if rec["diverged"]:
+        lines.append("DIVERGED: this run blew up; its numbers are not results.")
+    return "\n".join(lines)
+
+
+def cmd_simulate(args) -> int:
+    import jax
+
+    from smrlc_jax.results import check_writable, simulation_record, write_json
+    from smrlc_jax.sim import simulate_jit
+
+    cfg = load_config(args)
+    exp = cfg.experiment
+    out = Path(args.out or f"results/simulate/{cfg.name}_{exp.controller}.json")
+    check_writable(out, force=args.force)
+    key = jax.random.key(cfg.seed)
+    t0 = time.perf_counter()
+    res = jax.block_until_ready(
+        simulate_jit(exp, cfg.gains, cfg.plant_params, cfg.nominal_params, cfg.disturbance, key)
+    )
+    wall = time.perf_counter() - t0
+    rec = simulation_record(cfg, res, wall_s=wall)
+    print(f"{cfg.name}: {exp.controller} on {exp.plant.name}, {exp.periods} periods of {exp.T} s, dt = {exp.dt} s")
+    print(format_table(rec))
+    write_json(out, rec)
+    print(f"wrote {out} ({wall:.1f} s, compile included)")
+    return 0
+
+
+PLUGINS: dict[str, tuple[str, str]] = {}
+"""Subcommands defined in other modules: name -> (module with add_arguments(p) and run(args), help)."""
+
+
+def _command(name):
+    if name == "simulate":
+        return cmd_simulate
+    return importlib.import_module(PLUGINS[name][0]).run
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        return _command(args.command)(args)
+    except (ConfigError, UsageError, OutputExistsError) as err:
+        print(f"smrlc {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except (PermissionError, IsADirectoryError, NotADirectoryError) as err:
+        print(f"smrlc {args.command}: error: cannot write output: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:
+        if getattr(err, "errno", None) == 28:
+            print(f"smrlc {args.command}: error: disk full while writing: {err}", file=sys.stderr)
+            return 2
+        return _internal(args, err)
+    except KeyboardInterrupt:
+        print(f"smrlc {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as err:  # noqa: BLE001 - the last line of defence: log, short message
+        return _internal(args, err)
+
+
+def _internal(args, err) -> int:
+    log = Path(tempfile.gettempdir()) / "smrlc-error.log"
+    log.write_text(traceback.format_exc())
+    print(f"smrlc {args.command}: internal error: {type(err).__name__}: {err} (traceback in {log})", file=sys.stderr)
+    return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,328 @@
+"""TOML experiment files → a validated ``Config`` (static ``Experiment`` + traced pytrees).
+
+One vocabulary across TOML, CLI and Python, from the paper. Sections and keys:
+
+[experiment]  name, plant, controller, periods, dtype, seed, divergence_threshold
+[timing]      dt, substeps, integrator, a, delay
+[trajectory]  kind (circle | square | joint_cosine) and its fields (T, radius/side, center,
+              plane, v_max; or q0, amplitude)
+[learning]    law, N, kernel_slope, kernel_span, shape, n_harmonics
+[controller]  reaching, smc_scaling
+[gains]       Lambda, Gamma, K, Q, K_L, delta (per-joint lists or scalars)
+[plant]       the true plant's parameters (keys of the plant's parameter tuple)
+[nominal]     the SMC's model parameters (same keys; missing keys copy [plant])
+[disturbance] keys of ``smrlc_jax.disturbance.Disturbance``
+
+Every error is a ``ConfigError`` naming the key and what is allowed, raised before any compute.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from smrlc_jax import trajectory as traj
+from smrlc_jax.control.learning import LAWS, SHAPES, LearningLaw
+from smrlc_jax.disturbance import Disturbance
+from smrlc_jax.gains import GAIN_NAMES, Gains, make_gains
+from smrlc_jax.plants import PLANTS
+from smrlc_jax.sim import Experiment
+
+DATA_DIR = Path(__file__).resolve().parent / "data"
+EXPERIMENTS_DIR = DATA_DIR / "experiments"
+DEFAULT_CONFIG = EXPERIMENTS_DIR / "rtz_circle.toml"
+
+
+class ConfigError(ValueError):
+    """A bad config value; the message names the key and what is allowed."""
+
+
+SECTIONS = {
+    "experiment": {"name", "plant", "controller", "periods", "dtype", "seed", "divergence_threshold"},
+    "timing": {"dt", "substeps", "integrator", "a", "delay"},
+    "trajectory": None,  # depends on kind
+    "learning": {"law", "N", "kernel_slope", "kernel_span", "shape", "n_harmonics"},
+    "controller": {"reaching", "smc_scaling"},
+    "gains": set(GAIN_NAMES),
+    "plant": None,  # depends on plant
+    "nominal": None,
+    "disturbance": set(Disturbance._fields),
+}
+
+
+@dataclass(frozen=True)
+class Config:
+    experiment: Experiment
+    gains: Gains
+    plant_params: Any
+    nominal_params: Any
+    disturbance: Disturbance | None
+    seed: int
+    name: str
+    resolved: dict  # the complete config as plain TOML-able values
+
+
+def _check_keys(section: str, table: dict, allowed: set[str]) -> None:
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        raise ConfigError(
+            f"unknown key(s) {', '.join(f'[{section}].{k}' for k in unknown)}; "
+            f"allowed in [{section}]: {sorted(allowed)}"
+        )
+
+
+def _num(section, key, value, *, positive=False, nonneg=False, integer=False):
+    where = f"[{section}].{key}"
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(f"{where} = {value!r} must be a number")
+    if integer and (not float(value).is_integer()):
+        raise ConfigError(f"{where} = {value!r} must be a whole number")
+    if not np.isfinite(value):
+        raise ConfigError(f"{where} = {value!r} must be finite")
+    if positive and value <= 0:
+        raise ConfigError(f"{where} = {value!r} must be > 0")
+    if nonneg and value < 0:
+        raise ConfigError(f"{where} = {value!r} must be ≥ 0")
+    return int(value) if integer else float(value)
+
+
+def _choice(section, key, value, allowed):
+    if value not in allowed:
+        raise ConfigError(f"[{section}].{key} = {value!r}; allowed: {list(allowed)}")
+    return value
+
+
+def _params_from(section: str, table: dict, defaults) -> Any:
+    fields = defaults._fields
+    _check_keys(section, table, set(fields))
+    out = {}
+    for k in fields:
+        d = np.asarray(defaults._asdict()[k], dtype=np.float64)
+        if k not in table:
+            out[k] = d
+            continue
+        v = np.asarray(table[k], dtype=np.float64) if not isinstance(table[k], str) else None
+        if v is None or v.shape != d.shape:
+            raise ConfigError(
+                f"[{section}].{k} = {table[k]!r} must have shape {list(d.shape) or 'scalar'}"
+            )
+        if not np.all(np.isfinite(v)):
+            raise ConfigError(f"[{section}].{k} = {table[k]!r} must be finite")
+        if np.any(v < 0):
+            raise ConfigError(f"[{section}].{k} = {table[k]!r} must be ≥ 0")
+        out[k] = v
+    return type(defaults)(**out)
+
+
+def _path_from(table: dict):
+    t = dict(table)
+    kind = t.pop("kind", "circle")
+    _choice("trajectory", "kind", kind, traj.TRAJECTORIES)
+    cls = traj.TRAJECTORIES[kind]
+    names = {f.name for f in dataclasses.fields(cls)}
+    _check_keys("trajectory", t, names)
+    kw = {}
+    for k, v in t.items():
+        if isinstance(v, list):
+            kw[k] = tuple(_num("trajectory", k, x) for x in v)
+        elif isinstance(v, str):
+            kw[k] = v
+        else:
+            kw[k] = _num("trajectory", k, v, positive=k in ("T", "radius", "side", "v_max"))
+    path = cls(**kw)
+    try:
+        path.validate()
+    except ValueError as err:
+        raise ConfigError(f"[trajectory]: {err}") from None
+    return kind, path
+
+
+def from_dict(raw: dict, name: str = "config") -> Config:
+    """Validate a config dict (as read from TOML) and build the ``Config``."""
+    raw = copy.deepcopy(raw)
+    _check_keys("config", raw, set(SECTIONS))
+    for sec, allowed in SECTIONS.items():
+        if sec in raw and not isinstance(raw[sec], dict):
+            raise ConfigError(f"[{sec}] must be a table")
+        if allowed is not None and sec in raw:
+            _check_keys(sec, raw[sec], allowed)
+    ex, tm, lr, ct = (raw.get(s, {}) for s in ("experiment", "timing", "learning", "controller"))
+
+    plant_name = _choice("experiment", "plant", ex.get("plant", "rtz"), PLANTS)
+    plant = PLANTS[plant_name]
+    kind, path = _path_from(raw.get("trajectory", {}))
+
+    dt = _num("timing", "dt", tm.get("dt", 1e-3), positive=True)
+    a = _num("timing", "a", tm.get("a", 5), positive=True, integer=True)
+    try:
+        S = traj.steps_per_period(path.T, dt)
+    except ValueError as err:
+        raise ConfigError(f"[timing].dt / [trajectory].T: {err}") from None
+    if S % a:
+        raise ConfigError(
+            f"[timing].a = {a} does not divide the {S} steps per period; choose a divisor of {S}"
+        )
+    N = _num("learning", "N", lr.get("N", 100), integer=True)
+    if N < 2:
+        raise ConfigError(f"[learning].N = {N} must be ≥ 2 (number of shape functions)")
+    slope = _num("learning", "kernel_slope", lr.get("kernel_slope", 2.0), positive=True)
+    if "kernel_span" in lr:
+        span = _num("learning", "kernel_span", lr["kernel_span"], positive=True)
+        if abs(span - 2.0 / slope) > 1e-9 * span:
+            raise ConfigError(
+                f"[learning].kernel_span = {span} s disagrees with kernel_slope = {slope} 1/s: "
+                f"the kernel of Eqs. 40-42 reaches zero at span 2/m = {2.0 / slope:.6g} s; "
+                "give one of them, or both consistent"
+            )
+    if 2.0 / slope > path.T:
+        raise ConfigError(
+            f"[learning].kernel_span = {2.0 / slope} s is longer than the period T = {path.T} s"
+        )
+    learning = LearningLaw(
+        law=_choice("learning", "law", lr.get("law", "nodal"), LAWS),
+        N=N,
+        kernel_slope=slope,
+        shape=_choice("learning", "shape", lr.get("shape", "hat"), SHAPES),
+        n_harmonics=_num("learning", "n_harmonics", lr.get("n_harmonics", 20), positive=True, integer=True),
+    )
+    from smrlc_jax.control.feedback import CONTROLLERS, SMC_SCALINGS
+    from smrlc_jax.control.sliding import REACHING
+    from smrlc_jax.plants.integrate import INTEGRATORS
+    from smrlc_jax.sim import DTYPES
+
+    delay = tm.get("delay", True)
+    if not isinstance(delay, bool):
+        raise ConfigError(f"[timing].delay = {delay!r} must be true or false")
+    exp = Experiment(
+        plant=plant,
+        path=path,
+        dt=dt,
+        substeps=_num("timing", "substeps", tm.get("substeps", 4), positive=True, integer=True),
+        integrator=_choice("timing", "integrator", tm.get("integrator", "semi_implicit_euler"), INTEGRATORS),
+        a=a,
+        periods=_num("experiment", "periods", ex.get("periods", 10), positive=True, integer=True),
+        controller=_choice("experiment", "controller", ex.get("controller", "smrlc"), CONTROLLERS),
+        learning=learning,
+        reaching=_choice("controller", "reaching", ct.get("reaching", "sign"), REACHING),
+        smc_scaling=_choice("controller", "smc_scaling", ct.get("smc_scaling", "literal"), SMC_SCALINGS),
+        delay=delay,
+        dtype=_choice("experiment", "dtype", ex.get("dtype", "float32"), DTYPES),
+        divergence_threshold=_num(
+            "experiment", "divergence_threshold", ex.get("divergence_threshold", 10.0), positive=True
+        ),
+    )
+    n = plant.n_dof
+    gains_raw = raw.get("gains", {})
+    missing = [g for g in GAIN_NAMES if g not in gains_raw]
+    if missing:
+        raise ConfigError(f"[gains] is missing {missing}; give all of {list(GAIN_NAMES)}")
+    for k, v in gains_raw.items():
+        vals = v if isinstance(v, list) else [v]
+        for x in vals:
+            if isinstance(x, bool) or not isinstance(x, int | float):
+                raise ConfigError(f"[gains].{k} = {v!r} must be numbers")
+        if not all(np.isfinite(vals)) or any(x <= 0 for x in vals):
+            raise ConfigError(f"[gains].{k} = {v!r}: every entry must be finite and > 0")
+        if isinstance(v, list) and len(v) != n:
+            raise ConfigError(
+                f"[gains].{k} has {len(v)} entries; plant {plant_name!r} has {n} joints "
+                f"{list(plant.joint_names)}: give {n} values or one scalar"
+            )
+    gains = make_gains(n, **gains_raw)
+    defaults = plant.default_params()
+    params = _params_from("plant", raw.get("plant", {}), defaults)
+    nominal = _params_from("nominal", {**_plain(params), **raw.get("nominal", {})}, defaults)
+    dist = _disturbance_from(raw.get("disturbance", {}), n)
+    seed = _num("experiment", "seed", ex.get("seed", 0), nonneg=True, integer=True)
+    cfg_name = ex.get("name", name)
+
+    resolved = {
+        "experiment": {
+            "name": cfg_name,
+            "plant": plant_name,
+            "controller": exp.controller,
+            "periods": exp.periods,
+            "dtype": exp.dtype,
+            "seed": seed,
+            "divergence_threshold": exp.divergence_threshold,
+        },
+        "timing": {"dt": dt, "substeps": exp.substeps, "integrator": exp.integrator, "a": a, "delay": delay},
+        "trajectory": {"kind": kind, **{k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(path).items()}},
+        "learning": {
+            "law": learning.law,
+            "N": learning.N,
+            "kernel_slope": learning.kernel_slope,
+            "kernel_span": learning.kernel_span,
+            "shape": learning.shape,
+            "n_harmonics": learning.n_harmonics,
+        },
+        "controller": {"reaching": exp.reaching, "smc_scaling": exp.smc_scaling},
+        "gains": {k: np.asarray(v).tolist() for k, v in gains._asdict().items()},
+        "plant": _plain(params),
+        "nominal": _plain(nominal),
+    }
+    if dist is not None:
+        resolved["disturbance"] = {k: np.asarray(v).tolist() for k, v in dist._asdict().items() if v is not None}
+    return Config(exp, gains, params, nominal, dist, seed, cfg_name, resolved)
+
+
+def _plain(params) -> dict:
+    return {k: np.asarray(v).tolist() for k, v in params._asdict().items()}
+
+
+def _disturbance_from(table: dict, n: int) -> Disturbance | None:
+    if not table:
+        return None
+    out = {}
+    for k, v in table.items():
+        arr = np.asarray(v, dtype=np.float64)
+        if not np.all(np.isfinite(arr)):
+            raise ConfigError(f"[disturbance].{k} = {v!r} must be finite")
+        if k in ("torque_noise_std", "meas_noise_std", "quantization") and np.any(arr < 0):
+            raise ConfigError(f"[disturbance].{k} = {v!r} must be ≥ 0")
+        per_joint = k not in ("step_times",)
+        if per_joint and arr.shape[-1:] != (n,):
+            raise ConfigError(f"[disturbance].{k} must have {n} entries per row (one per joint)")
+        out[k] = arr
+    pairs = [("periodic_cos", "periodic_sin"), ("step_times", "step_torques")]
+    for x, y in pairs:
+        if (x in out) != (y in out):
+            raise ConfigError(f"[disturbance]: give both {x} and {y}, or neither")
+    if "periodic_cos" in out and out["periodic_cos"].shape != out["periodic_sin"].shape:
+        raise ConfigError("[disturbance].periodic_cos and periodic_sin must have the same shape (H, n)")
+    if "step_times" in out and out["step_torques"].shape != (out["step_times"].shape[0], n):
+        raise ConfigError("[disturbance].step_torques must have shape (len(step_times), n)")
+    return Disturbance(**out)
+
+
+def read_toml(path: str | Path) -> dict:
+    """Read a TOML file; a missing or malformed file is a ``ConfigError``."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"config file {str(p)!r} does not exist")
+    try:
+        return tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"config file {str(p)!r} is not valid TOML: {err}") from None
+
+
+def load(path: str | Path | None = None, **overrides) -> Config:
+    """Load a TOML experiment (default: the embedded ``rtz_circle.toml``) with optional overrides.
+
+    overrides: section=dict pairs merged into the file's tables, e.g.
+    ``load(experiment={"periods": 3})``.
+    """
+    p = DEFAULT_CONFIG if path is None else Path(path)
+    raw = read_toml(p)
+    for sec, table in overrides.items():
+        if table:
+            if sec not in SECTIONS:
+                raise ConfigError(f"unknown config section [{sec}]; allowed: {sorted(SECTIONS)}")
+            raw.setdefault(sec, {}).update(table)
+    return from_dict(raw, name=p.stem)
