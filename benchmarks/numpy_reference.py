@@ -533,59 +533,69 @@ def cosine_reference(T, dt, c=(0.0, 0.3, 0.1), A=(0.2, 0.05, 0.05)):
     return c + A * (1.0 - np.cos(w * t)), A * w * np.sin(w * t), A * w**2 * np.cos(w * t)
 
 
+def _median_time(fn, repeats=3):
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times)), out
+
+
 def _main(periods=3):
     T, dt, a, N, slope, substeps = 10.0, 1e-3, 5, 100, 2.0, 4
     ref = cosine_reference(T, dt)
     plant = DEFAULT_PARAMS
     # The SMC's model must differ from the plant (THEORY §3): 10 % light masses, half the friction.
-    nominal = {**DEFAULT_PARAMS, "M3": 2.7, "M4": 3.6, "b": 0.5 * plant["b"]}
-    nominal["Fc"] = 0.5 * plant["Fc"]
-    tables = learning_tables("nodal", T, dt, a, N, slope)
-    common = dict(law_tables=tables, periods=periods, dt=dt, a=a, substeps=substeps)
+    nominal = {**plant, "M3": 2.7, "M4": 3.6, "b": 0.5 * plant["b"], "Fc": 0.5 * plant["Fc"]}
+    nodal = learning_tables("nodal", T, dt, a, N, slope)
+    common = dict(periods=periods, dt=dt, a=a, substeps=substeps)
 
     cases = [
-        ("PD", dict(controller="pd")),
-        ("SMC literal", dict(controller="smc")),
-        ("SMC normalised", dict(controller="smc", smc_scaling="normalised")),
-        ("SMRLC nodal", dict(controller="smrlc")),
-        ("SMRLC nodal, RK4", dict(controller="smrlc", integrator="rk4")),
-        ("SMRLC nodal, bound.", dict(controller="smrlc", reaching="boundary")),
+        ("PD", dict(controller="pd", law_tables=None)),
+        ("SMC literal", dict(controller="smc", law_tables=None)),
+        ("SMC normalised", dict(controller="smc", law_tables=None, smc_scaling="normalised")),
+        ("SMRLC nodal", dict(controller="smrlc", law_tables=nodal)),
+        ("SMRLC nodal, RK4", dict(controller="smrlc", law_tables=nodal, integrator="rk4")),
+        ("SMRLC nodal, s/(|s|+δ)", dict(controller="smrlc", law_tables=nodal, reaching="boundary")),
+        (
+            "SMRLC messner",
+            dict(controller="smrlc", law_tables=learning_tables("messner", T, dt, a, N, slope)),
+        ),
+        (
+            "SMRLC direct (hat)",
+            dict(controller="smrlc", law_tables=learning_tables("direct", T, dt, a, N, slope)),
+        ),
     ]
-    print(f"q_d = c + A(1 - cos 2πt/T), A = [0.2, 0.05, 0.05]; paper gains; dt = {dt}, T = {T},")
-    print(f"a = {a}, N = {N}, m = {slope}, {substeps} substeps, delay on, {periods} periods")
-    print("per-period max |e| (θ mrad, R mm, Z mm) and max end-effector error (mm)")
-    header = f"{'controller':<21}{'p':>2}{'θ mrad':>10}{'R mm':>9}{'Z mm':>9}{'ee mm':>9}"
+    print("q_d = c + A(1 - cos 2πt/T), c = [0, 0.3, 0.1], A = [0.2, 0.05, 0.05]; paper gains;")
+    print(f"dt = {dt}, T = {T}, a = {a}, N = {N}, m = {slope}, {substeps} substeps, delay on;")
+    print("SMC model: M3, M4 10 % light, friction halved. Per-period max |e| and max ee error:")
+    header = f"{'controller':<24}{'p':>2}{'θ mrad':>9}{'R mm':>8}{'Z mm':>8}{'ee mm':>8}"
     print(header)
     print("-" * len(header))
-    results = {}
     for name, opts in cases:
         res = simulate_loop(*ref, plant, nominal, PAPER_GAINS, **common, **opts)
-        results[name] = res
         for pp in range(periods):
             e = 1e3 * res["max_abs_error"][pp]
             ee = res["ee_max_error_mm"][pp]
             label = name if pp == 0 else ""
-            print(f"{label:<21}{pp + 1:>2}{e[0]:>10.3f}{e[1]:>9.3f}{e[2]:>9.3f}{ee:>9.3f}")
+            print(f"{label:<24}{pp + 1:>2}{e[0]:>9.3f}{e[1]:>8.3f}{e[2]:>8.3f}{ee:>8.3f}")
 
-    one = dict(common, periods=1)
-    t0 = time.perf_counter()
-    single = simulate_loop(*ref, plant, nominal, PAPER_GAINS, controller="smrlc", **one)
-    t_loop = time.perf_counter() - t0
-
+    one = dict(common, periods=1, controller="smrlc", law_tables=nodal)
     B = 64
     scale = np.linspace(1.0, 1.5, B)  # friction scale over the batch; member 0 is the plant
     batched = {**plant, "b": scale[:, None] * plant["b"], "Fc": scale[:, None] * plant["Fc"]}
-    t0 = time.perf_counter()
-    vec = simulate_vectorised(*ref, batched, nominal, PAPER_GAINS, controller="smrlc", **one)
-    t_vec = time.perf_counter() - t0
+    t_loop, single = _median_time(lambda: simulate_loop(*ref, plant, nominal, PAPER_GAINS, **one))
+    t_vec, vec = _median_time(
+        lambda: simulate_vectorised(*ref, batched, nominal, PAPER_GAINS, **one)
+    )
     S = ref[0].shape[0]
     diff = max(np.max(np.abs(vec[k][0] - single[k])) for k in single)
     print()
-    print(
-        f"throughput, SMRLC nodal, semi-implicit Euler x{substeps}, float64, 1 period = {S} steps"
-    )
-    print(f"  simulate_loop              : {S / t_loop:12.4g} rollout-steps/s ({t_loop:.2f} s)")
-    print(f"  simulate_vectorised (B={B}): {B * S / t_vec:12.4g} rollout-steps/s ({t_vec:.2f} s)")
+    print(f"throughput (median of 3), SMRLC nodal, semi-implicit Euler x{substeps}, float64,")
+    print(f"1 period = {S} steps:")
+    print(f"  simulate_loop              : {S / t_loop:10.3g} rollout-steps/s ({t_loop:.2f} s)")
+    print(f"  simulate_vectorised (B={B}): {B * S / t_vec:10.3g} rollout-steps/s ({t_vec:.2f} s)")
     print(f"  vectorised member 0 vs loop: max |difference| over all metrics = {diff:.3g}")
 
 

@@ -174,6 +174,10 @@ def from_dict(raw: dict, name: str = "config") -> Config:
     slope = _num("learning", "kernel_slope", lr.get("kernel_slope", 2.0), positive=True)
     if "kernel_span" in lr:
         span = _num("learning", "kernel_span", lr["kernel_span"], positive=True)
+        if span > path.T:
+            raise ConfigError(
+                f"[learning].kernel_span = {span} s is longer than the period T = {path.T} s"
+            )
         if abs(span - 2.0 / slope) > 1e-9 * span:
             raise ConfigError(
                 f"[learning].kernel_span = {span} s disagrees with kernel_slope = {slope} 1/s: "

@@ -100,7 +100,7 @@ class Experiment:
         for ok, msg in checks:
             if not ok:
                 raise ValueError(msg)
-        if self.dtype == "float64" and not jax.config.jax_enable_x64:
+        if self.dtype == "float64" and jnp.zeros((), jnp.float64).dtype != jnp.float64:
             raise ValueError(
                 "dtype = 'float64' needs jax_enable_x64: call jax.config.update('jax_enable_x64', True) "
                 "first (the smrlc command does this for you)"
@@ -187,6 +187,7 @@ def simulate(
     disturbance: ``Disturbance`` (default none); key: a ``jax.random`` key, needed when the
     disturbance draws noise; init_coeffs: (M, n) learned coefficients to start from (zeros).
     """
+    exp.validate()
     dtype = jnp.dtype(exp.dtype)
     cast = lambda tree: jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), tree)
     plant = exp.plant

@@ -33,6 +33,7 @@ optimum to the grid's resolution when that optimum is interior and unique.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -302,6 +303,9 @@ def _score(result: BoundResult, objective):
     return jnp.where(result.valid & jnp.isfinite(value), value, -jnp.inf)
 
 
+@functools.partial(
+    jax.jit, static_argnames=("convention", "n_grid", "n_refine", "objective", "sigma_decades")
+)
 def bound(
     gains: Gains,
     inputs: BoundInputs,
@@ -309,6 +313,7 @@ def bound(
     *,
     c=None,
     n_grid: int = 48,
+    n_refine: int = 1,
     objective: str = "bound",
     sigma_decades: tuple[float, float] = (-8.0, 4.0),
 ) -> BoundResult:
@@ -328,15 +333,16 @@ def bound(
     Optimisation (unless given): σ_S on a log grid σ_S = σ_ref·10^v, σ_ref = k_m λ_min(Λ),
     v in ``sigma_decades`` (all conventions; ``inputs.sigma_s`` fixes it); for ``sound`` also c
     = u·λ_min(Λ), u = logistic(w), w uniform in [−9, 9] so that both ends of (0, λ_min(Λ)) are
-    resolved (``c=`` fixes it). n_grid points per free axis, then a second grid of n_grid points
-    per axis spanning ±1 step around the best. ``objective="bound"`` minimises the ultimate
-    bound (it maximises γ for paper, γσ_S for typofix, γσ_Sρ for sound, which is ε-free and
-    still ranks points when ε = 0); ``"rate"`` maximises γ. The optimisers are returned
+    resolved (``c=`` fixes it). n_grid points per free axis, then ``n_refine`` more grids of
+    n_grid points per axis, each spanning ±1 step of the previous grid around the best point.
+    ``objective="bound"`` minimises the ultimate bound (it maximises γ for paper, γσ_S for
+    typofix, γσ_Sρ for sound, which is ε-free and still ranks points when ε = 0); ``"rate"``
+    maximises γ. The optimisers are returned
     (``sigma_s``, ``c``). Gradients: see the module docstring (envelope theorem).
 
     gains: ``Gains`` of shape (n,) each; inputs: ``BoundInputs`` of scalars. The dtype follows
-    the gains (float32 or float64). Static: convention, objective, n_grid, whether c and
-    inputs.sigma_s are None. Returns a ``BoundResult``.
+    the gains (float32 or float64). Jitted; static: convention, n_grid, n_refine, objective,
+    sigma_decades, and whether c and inputs.sigma_s are None. Returns a ``BoundResult``.
     """
     if convention not in CONVENTIONS:
         raise ValueError(f"convention {convention!r} unknown; use one of {CONVENTIONS}")
@@ -344,6 +350,8 @@ def bound(
         raise ValueError(f"objective {objective!r} unknown; use one of {OBJECTIVES}")
     if n_grid < 2:
         raise ValueError(f"n_grid = {n_grid}; give at least 2 points per grid axis")
+    if n_refine < 0:
+        raise ValueError(f"n_refine = {n_refine}; give 0 or more refinement stages")
     dtype = _dtype(gains)
     gains = Gains(*(jnp.asarray(g, dtype) for g in gains))
     inputs = BoundInputs(
@@ -365,26 +373,32 @@ def bound(
         return _evaluate(convention, gains, inputs, sigma, c_val)
 
     if free_sigma or free_c:
+        # Each stage is a grid of n_grid points per free axis, centre ± span; the next stage is
+        # centred on the best point so far with span = one step of the previous grid.
         v_lo, v_hi = sigma_decades
-        w_axis = jnp.linspace(-9.0, 9.0, n_grid, dtype=dtype) if free_c else jnp.zeros(1, dtype)
-        v_axis = jnp.linspace(v_lo, v_hi, n_grid, dtype=dtype) if free_sigma else jnp.zeros(1, dtype)
-        dw = 18.0 / (n_grid - 1) if free_c else 0.0
-        dv = (v_hi - v_lo) / (n_grid - 1) if free_sigma else 0.0
+        unit = jnp.linspace(-1.0, 1.0, n_grid, dtype=dtype)
+        shrink = 2.0 / (n_grid - 1)
+        on = jnp.asarray([free_c, free_sigma], dtype)
+        centre0 = jnp.asarray([0.0, (v_lo + v_hi) / 2], dtype) * on
+        span0 = jnp.asarray([9.0, (v_hi - v_lo) / 2], dtype) * on
 
-        def best(w_axis, v_axis):
-            W, Vg = jnp.meshgrid(w_axis, v_axis, indexing="ij")
+        def stage(carry, _):
+            centre, span, best_wv, best_score = carry
+            W, Vg = jnp.meshgrid(
+                centre[0] + span[0] * unit if free_c else centre[:1],
+                centre[1] + span[1] * unit if free_sigma else centre[1:],
+                indexing="ij",
+            )
             scores = jax.vmap(lambda w, v: _score(point(w, v), objective))(W.ravel(), Vg.ravel())
             i = jnp.argmax(scores)
-            return W.ravel()[i], Vg.ravel()[i], scores[i]
+            better = scores[i] > best_score
+            best_wv = jnp.where(better, jnp.stack([W.ravel()[i], Vg.ravel()[i]]), best_wv)
+            best_score = jnp.maximum(scores[i], best_score)
+            return (best_wv, span * shrink, best_wv, best_score), None
 
-        w1, v1, s1 = best(w_axis, v_axis)
-        steps = jnp.linspace(-1.0, 1.0, n_grid, dtype=dtype)
-        w2, v2, s2 = best(
-            w1 + dw * steps if free_c else w_axis, v1 + dv * steps if free_sigma else v_axis
-        )
-        second = s2 >= s1
-        w_opt = jax.lax.stop_gradient(jnp.where(second, w2, w1))
-        v_opt = jax.lax.stop_gradient(jnp.where(second, v2, v1))
+        init = (centre0, span0, centre0, jnp.asarray(-jnp.inf, dtype))
+        (_, _, best_wv, _), _ = jax.lax.scan(stage, init, None, length=1 + n_refine)
+        w_opt, v_opt = jax.lax.stop_gradient(best_wv)
     else:
         w_opt = v_opt = jnp.zeros((), dtype)
     return point(w_opt, v_opt)
@@ -464,7 +478,7 @@ class DecayCheck(NamedTuple):
     n_intervals: int
 
 
-def check_decay(V, t, gamma, epsilon, *, atol: float = 0.0) -> DecayCheck:
+def check_decay(V, t, gamma, epsilon, *, rtol: float = 1e-6, atol: float = 0.0) -> DecayCheck:
     """Check V̇ ≤ −2γV + ε (Eq. 31) on a sampled trace by one-step finite differences.
 
     On each interval [t_k, t_k+1] of length h, the finite-difference residual is
@@ -472,7 +486,9 @@ def check_decay(V, t, gamma, epsilon, *, atol: float = 0.0) -> DecayCheck:
     which tends to V̇ + 2γV − ε as h → 0, and which is ≤ 0 for every trace satisfying the
     inequality (the comparison lemma over one interval), so an exact solution of V̇ = −2γV + ε
     is never flagged (the plain difference quotient would flag it at O(h²)). An interval fails
-    when r_k > atol. V, t: (T,) arrays (NumPy or JAX); gamma, epsilon: scalars. Host-side.
+    when r_k > atol + rtol·(|V_k+1| + |V_k| + (1 − e^(−2γh))ε/(2γ))/h, the second term being
+    rounding in the three terms of r_k. V, t: (T,) arrays (NumPy or JAX); gamma, epsilon:
+    scalars. Host-side.
     """
     V = np.asarray(V, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64)
@@ -483,7 +499,8 @@ def check_decay(V, t, gamma, epsilon, *, atol: float = 0.0) -> DecayCheck:
     decay = np.exp(-2 * gamma * h)
     gain = -np.expm1(-2 * gamma * h) / (2 * gamma) if gamma > 0 else h
     residual = (V[1:] - decay * V[:-1] - gain * epsilon) / h
-    failed = residual > atol
+    scale = (np.abs(V[1:]) + np.abs(V[:-1]) + gain * abs(epsilon)) / h
+    failed = residual > atol + rtol * scale
     return DecayCheck(
         fraction_failed=float(np.mean(failed)) if failed.size else 0.0,
         worst_violation=float(np.max(residual)) if residual.size else -math.inf,
