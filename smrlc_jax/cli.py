@@ -27,7 +27,8 @@ def _add_common(p: argparse.ArgumentParser) -> None:
 
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
-        prog="smrlc", description="Sliding-mode repetitive learning control (Liu & Lee 2000) in JAX."
+        prog="smrlc",
+        description="Sliding-mode repetitive learning control (Liu & Lee 2000) in JAX.",
     )
     sub = ap.add_subparsers(dest="command", required=True)
     p = sub.add_parser("simulate", help="run one closed-loop simulation, print per-period errors")
@@ -36,7 +37,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--learning", help="learning law: nodal | messner | direct")
     p.add_argument("--reaching", help="sign | boundary")
     p.add_argument("--smc-scaling", help="literal | normalized")
-    p.add_argument("--out", help="JSON results file (default results/simulate/<name>_<controller>.json)")
+    p.add_argument(
+        "--out", help="JSON results file (default results/simulate/<name>_<controller>.json)"
+    )
     for name, (module, help_) in PLUGINS.items():
         mod = importlib.import_module(module)
         sp = sub.add_parser(name, help=help_)
@@ -78,7 +81,9 @@ def format_table(rec: dict) -> str:
     names = rec["joint_names"]
     units = rec["joint_units"]
     head = ["period"] + (["ee max [mm]"] if "ee_max_error_mm" in pp else [])
-    head += [f"max|e_{n}| [{'mrad' if u == 'rad' else 'mm'}]" for n, u in zip(names, units, strict=True)]
+    head += [
+        f"max|e_{n}| [{'mrad' if u == 'rad' else 'mm'}]" for n, u in zip(names, units, strict=True)
+    ]
     head += [f"max|u_{n}|" for n in names]
     lines = ["  ".join(f"{h:>14}" for h in head)]
     for p in range(rec["periods"]):
@@ -112,14 +117,21 @@ def cmd_simulate(args) -> int:
     )
     wall = time.perf_counter() - t0
     rec = simulation_record(cfg, res, wall_s=wall)
-    print(f"{cfg.name}: {exp.controller} on {exp.plant.name}, {exp.periods} periods of {exp.T} s, dt = {exp.dt} s")
+    print(
+        f"{cfg.name}: {exp.controller} on {exp.plant.name}, {exp.periods} periods of {exp.T} s, dt = {exp.dt} s"
+    )
     print(format_table(rec))
     write_json(out, rec)
     print(f"wrote {out} ({wall:.1f} s, compile included)")
     return 0
 
 
-PLUGINS: dict[str, tuple[str, str]] = {}
+PLUGINS: dict[str, tuple[str, str]] = {
+    "reproduce": (
+        "smrlc_jax.cli_reproduce",
+        "reproduce the paper's experiments, figures and claims (Figs. 8-14)",
+    ),
+}
 """Subcommands defined in other modules: name -> (module with add_arguments(p) and run(args), help)."""
 
 
@@ -154,7 +166,10 @@ def main(argv: list[str] | None = None) -> int:
 def _internal(args, err) -> int:
     log = Path(tempfile.gettempdir()) / "smrlc-error.log"
     log.write_text(traceback.format_exc())
-    print(f"smrlc {args.command}: internal error: {type(err).__name__}: {err} (traceback in {log})", file=sys.stderr)
+    print(
+        f"smrlc {args.command}: internal error: {type(err).__name__}: {err} (traceback in {log})",
+        file=sys.stderr,
+    )
     return 1
 
 

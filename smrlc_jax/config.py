@@ -44,7 +44,15 @@ class ConfigError(ValueError):
 
 
 SECTIONS = {
-    "experiment": {"name", "plant", "controller", "periods", "dtype", "seed", "divergence_threshold"},
+    "experiment": {
+        "name",
+        "plant",
+        "controller",
+        "periods",
+        "dtype",
+        "seed",
+        "divergence_threshold",
+    },
     "timing": {"dt", "substeps", "integrator", "a", "delay"},
     "trajectory": None,  # depends on kind
     "learning": {"law", "N", "kernel_slope", "kernel_span", "shape", "n_harmonics"},
@@ -193,7 +201,9 @@ def from_dict(raw: dict, name: str = "config") -> Config:
         N=N,
         kernel_slope=slope,
         shape=_choice("learning", "shape", lr.get("shape", "hat"), SHAPES),
-        n_harmonics=_num("learning", "n_harmonics", lr.get("n_harmonics", 20), positive=True, integer=True),
+        n_harmonics=_num(
+            "learning", "n_harmonics", lr.get("n_harmonics", 20), positive=True, integer=True
+        ),
     )
     from smrlc_jax.control.feedback import CONTROLLERS, SMC_SCALINGS
     from smrlc_jax.control.sliding import REACHING
@@ -208,17 +218,24 @@ def from_dict(raw: dict, name: str = "config") -> Config:
         path=path,
         dt=dt,
         substeps=_num("timing", "substeps", tm.get("substeps", 4), positive=True, integer=True),
-        integrator=_choice("timing", "integrator", tm.get("integrator", "semi_implicit_euler"), INTEGRATORS),
+        integrator=_choice(
+            "timing", "integrator", tm.get("integrator", "semi_implicit_euler"), INTEGRATORS
+        ),
         a=a,
         periods=_num("experiment", "periods", ex.get("periods", 10), positive=True, integer=True),
         controller=_choice("experiment", "controller", ex.get("controller", "smrlc"), CONTROLLERS),
         learning=learning,
         reaching=_choice("controller", "reaching", ct.get("reaching", "sign"), REACHING),
-        smc_scaling=_choice("controller", "smc_scaling", ct.get("smc_scaling", "literal"), SMC_SCALINGS),
+        smc_scaling=_choice(
+            "controller", "smc_scaling", ct.get("smc_scaling", "literal"), SMC_SCALINGS
+        ),
         delay=delay,
         dtype=_choice("experiment", "dtype", ex.get("dtype", "float32"), DTYPES),
         divergence_threshold=_num(
-            "experiment", "divergence_threshold", ex.get("divergence_threshold", 10.0), positive=True
+            "experiment",
+            "divergence_threshold",
+            ex.get("divergence_threshold", 10.0),
+            positive=True,
         ),
     )
     n = plant.n_dof
@@ -256,8 +273,20 @@ def from_dict(raw: dict, name: str = "config") -> Config:
             "seed": seed,
             "divergence_threshold": exp.divergence_threshold,
         },
-        "timing": {"dt": dt, "substeps": exp.substeps, "integrator": exp.integrator, "a": a, "delay": delay},
-        "trajectory": {"kind": kind, **{k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(path).items()}},
+        "timing": {
+            "dt": dt,
+            "substeps": exp.substeps,
+            "integrator": exp.integrator,
+            "a": a,
+            "delay": delay,
+        },
+        "trajectory": {
+            "kind": kind,
+            **{
+                k: list(v) if isinstance(v, tuple) else v
+                for k, v in dataclasses.asdict(path).items()
+            },
+        },
         "learning": {
             "law": learning.law,
             "N": learning.N,
@@ -272,7 +301,9 @@ def from_dict(raw: dict, name: str = "config") -> Config:
         "nominal": _plain(nominal),
     }
     if dist is not None:
-        resolved["disturbance"] = {k: np.asarray(v).tolist() for k, v in dist._asdict().items() if v is not None}
+        resolved["disturbance"] = {
+            k: np.asarray(v).tolist() for k, v in dist._asdict().items() if v is not None
+        }
     return Config(exp, gains, params, nominal, dist, seed, cfg_name, resolved)
 
 
@@ -299,7 +330,9 @@ def _disturbance_from(table: dict, n: int) -> Disturbance | None:
         if (x in out) != (y in out):
             raise ConfigError(f"[disturbance]: give both {x} and {y}, or neither")
     if "periodic_cos" in out and out["periodic_cos"].shape != out["periodic_sin"].shape:
-        raise ConfigError("[disturbance].periodic_cos and periodic_sin must have the same shape (H, n)")
+        raise ConfigError(
+            "[disturbance].periodic_cos and periodic_sin must have the same shape (H, n)"
+        )
     if "step_times" in out and out["step_torques"].shape != (out["step_times"].shape[0], n):
         raise ConfigError("[disturbance].step_torques must have shape (len(step_times), n)")
     return Disturbance(**out)

@@ -99,7 +99,9 @@ def check_writable(path: str | Path, *, force: bool, is_dir: bool = False) -> Pa
     path = Path(path)
     if path.exists():
         if is_dir and path.is_dir() and any(path.iterdir()) and not force:
-            raise OutputExistsError(f"output folder {str(path)!r} exists and is not empty; pass --force to replace")
+            raise OutputExistsError(
+                f"output folder {str(path)!r} exists and is not empty; pass --force to replace"
+            )
         if not is_dir and not force:
             raise OutputExistsError(f"output file {str(path)!r} exists; pass --force to replace it")
     target = path if is_dir else path.parent

@@ -18,7 +18,14 @@ import numpy as np
 
 from smrlc_jax import trajectory as traj
 from smrlc_jax.control import feedback
-from smrlc_jax.control.learning import LearningLaw, Layout, block_layout, dense_layout, layout, tables
+from smrlc_jax.control.learning import (
+    Layout,
+    LearningLaw,
+    block_layout,
+    dense_layout,
+    layout,
+    tables,
+)
 from smrlc_jax.control.sliding import REACHING
 from smrlc_jax.disturbance import NO_DISTURBANCE, Disturbance
 from smrlc_jax.gains import Gains
@@ -58,6 +65,16 @@ class Experiment:
     trace: bool = False
     remat: bool = False
     divergence_threshold: float = 10.0
+    unroll: int = 1
+    loop: str = "auto"
+
+    @property
+    def rolled(self) -> bool:
+        """Inner steps and substeps as rolled loops (CPU) or unrolled code (GPU); 'auto' picks
+        by the default backend. Results are the same either way (tested)."""
+        if self.loop == "auto":
+            return jax.default_backend() == "cpu"
+        return self.loop == "rolled"
 
     @property
     def T(self) -> float:
@@ -82,11 +99,24 @@ class Experiment:
             ),
             (self.substeps >= 1, f"substeps = {self.substeps} must be an integer ≥ 1"),
             (self.periods >= 1, f"periods = {self.periods} must be an integer ≥ 1"),
-            (self.integrator in INTEGRATORS, f"integrator = {self.integrator!r}; allowed: {list(INTEGRATORS)}"),
-            (self.controller in feedback.CONTROLLERS, f"controller = {self.controller!r}; allowed: {list(feedback.CONTROLLERS)}"),
+            (
+                self.integrator in INTEGRATORS,
+                f"integrator = {self.integrator!r}; allowed: {list(INTEGRATORS)}",
+            ),
+            (
+                self.controller in feedback.CONTROLLERS,
+                f"controller = {self.controller!r}; allowed: {list(feedback.CONTROLLERS)}",
+            ),
             (self.reaching in REACHING, f"reaching = {self.reaching!r}; allowed: {list(REACHING)}"),
-            (self.smc_scaling in feedback.SMC_SCALINGS, f"smc_scaling = {self.smc_scaling!r}; allowed: {list(feedback.SMC_SCALINGS)}"),
+            (
+                self.smc_scaling in feedback.SMC_SCALINGS,
+                f"smc_scaling = {self.smc_scaling!r}; allowed: {list(feedback.SMC_SCALINGS)}",
+            ),
             (self.dtype in DTYPES, f"dtype = {self.dtype!r}; allowed: {list(DTYPES)}"),
+            (
+                self.loop in ("auto", "rolled", "unrolled"),
+                f"loop = {self.loop!r}; allowed: ['auto', 'rolled', 'unrolled']",
+            ),
             (self.learning.N >= 2, f"N = {self.learning.N} must be ≥ 2"),
             (
                 np.isfinite(self.learning.kernel_slope) and self.learning.kernel_slope > 0,
@@ -213,7 +243,9 @@ def simulate(
         return jnp.asarray(np.reshape(x, (nb, R, a) + x.shape[1:]), dtype)
 
     t_in = np.arange(S) * dt
-    xs_ref = dict(q=blocks(ref.q), qd=blocks(ref.qd), qdd=blocks(ref.qdd), p=blocks(p_d), t=blocks(t_in))
+    xs_ref = dict(
+        q=blocks(ref.q), qd=blocks(ref.qd), qdd=blocks(ref.qdd), p=blocks(p_d), t=blocks(t_in)
+    )
     if dist.periodic_cos is not None:
         H = dist.periodic_cos.shape[0]
         w = 2 * np.pi * np.arange(1, H + 1) / exp.T
@@ -223,6 +255,7 @@ def simulate(
     w_loc = jnp.asarray(lay.w_loc, dtype)
     has_fk = plant.forward_kinematics is not None
     ctrl = exp.controller
+    rolled = exp.rolled
 
     def measure(q, noise):
         qm = q
@@ -241,25 +274,32 @@ def simulate(
         S_acc, w_hat = c.S_acc + s * dt, c.w_hat
         if learn_now:
             window = window - gains.K_L * u_loc[r][:, None] * S_acc[None, :]
-            w_hat = w_loc[r] @ window
+            w_hat = jnp.sum(w_loc[r][:, None] * window, axis=0)
             S_acc = jnp.zeros_like(S_acc)
         if ctrl == "pd":
             u_cmd = feedback.pd(gains, e, e_dot)
         elif ctrl == "smc":
             qd_m = qd_d + e_dot
-            u_cmd = feedback.smc(plant, nominal, gains, qm, qd_m, s, e, e_dot, qdd_d, exp.reaching, exp.smc_scaling)
+            u_cmd = feedback.smc(
+                plant, nominal, gains, qm, qd_m, s, e, e_dot, qdd_d, exp.reaching, exp.smc_scaling
+            )
         else:
             u_cmd = feedback.smrlc(gains, s, w_hat, exp.reaching)
         u = c.u_prev if exp.delay else u_cmd
         d_ext = jnp.zeros_like(u)
         if dist.periodic_cos is not None:
-            d_ext = d_ext + x["cos"][i] @ dist.periodic_cos + x["sin"][i] @ dist.periodic_sin
+            d_ext = d_ext + jnp.sum(
+                x["cos"][i][:, None] * dist.periodic_cos + x["sin"][i][:, None] * dist.periodic_sin,
+                axis=0,
+            )
         if dist.torque_noise_std is not None:
             d_ext = d_ext + dist.torque_noise_std * noises[1][i]
         if dist.step_times is not None:
             on = (t_off + x["t"][i]) >= dist.step_times  # (J,)
-            d_ext = d_ext + on.astype(dtype) @ dist.step_torques
-        ee = jnp.linalg.norm(plant.forward_kinematics(qm) - p_dk) if has_fk else jnp.zeros((), dtype)
+            d_ext = d_ext + jnp.sum(on.astype(dtype)[:, None] * dist.step_torques, axis=0)
+        ee = (
+            jnp.linalg.norm(plant.forward_kinematics(qm) - p_dk) if has_fk else jnp.zeros((), dtype)
+        )
         acc = _Acc(
             max_e=jnp.maximum(acc.max_e, jnp.abs(e)),
             sum_e2=acc.sum_e2 + e * e,
@@ -267,7 +307,9 @@ def simulate(
             max_u=jnp.maximum(acc.max_u, jnp.abs(u)),
             max_ee=jnp.maximum(acc.max_ee, ee),
         )
-        q_new, qd_new = plant_step(plant, params, c.q, c.qd, u - d_ext, dt, exp.substeps, exp.integrator)
+        q_new, qd_new = plant_step(
+            plant, params, c.q, c.qd, u - d_ext, dt, exp.substeps, exp.integrator, rolled
+        )
         c = _Carry(q_new, qd_new, e, xi, u_cmd, S_acc, w_hat)
         rec = (qm, e, s, u, w_hat) if exp.trace else None
         return c, acc, window, rec
@@ -276,11 +318,28 @@ def simulate(
         c, acc, window = state
         x, r, n_r = xs_r
         noises = (n_r[0], n_r[1])
-        recs = []
-        for i in range(a):
-            c, acc, window, rec = inner(c, acc, window, x, i, ctrl == "smrlc" and i == 0, r, t_off, noises)
-            recs.append(rec)
-        out = jax.tree_util.tree_map(lambda *z: jnp.stack(z), *recs) if exp.trace else None
+        c, acc, window, rec0 = inner(c, acc, window, x, 0, ctrl == "smrlc", r, t_off, noises)
+        if not rolled:
+            recs = [rec0]
+            for i in range(1, a):
+                c, acc, _, rec = inner(c, acc, None, x, i, False, r, t_off, noises)
+                recs.append(rec)
+            out = jax.tree_util.tree_map(lambda *z: jnp.stack(z), *recs) if exp.trace else None
+            return (c, acc, window), out
+        if a == 1:
+            out = jax.tree_util.tree_map(lambda z: z[None], rec0) if exp.trace else None
+            return (c, acc, window), out
+
+        # The a − 1 steps between learning instants as a rolled loop (smaller kernels on CPU).
+        def between(st, i):
+            c, acc = st
+            c, acc, _, rec = inner(c, acc, None, x, i, False, r, t_off, noises)
+            return (c, acc), rec
+
+        (c, acc), recs = jax.lax.scan(between, (c, acc), jnp.arange(1, a))
+        out = None
+        if exp.trace:
+            out = jax.tree_util.tree_map(lambda z0, z: jnp.concatenate([z0[None], z]), rec0, recs)
         return (c, acc, window), out
 
     def block(state, xs_b):
@@ -297,7 +356,7 @@ def simulate(
             return learning_step(st, (x_r, r, (mn_r, tn_r)), t_off, kb)
 
         (c, acc, window), out = jax.lax.scan(
-            body, (c, acc, window), (x_b, jnp.arange(R), mn, tn)
+            body, (c, acc, window), (x_b, jnp.arange(R), mn, tn), unroll=exp.unroll
         )
         C_rot = C_rot.at[:B].set(window)
         if lay.shift:
@@ -338,7 +397,11 @@ def simulate(
     C_rot0 = jnp.roll(C0, lay.h, axis=0) if lay.h else C0
     (c_end, C_rot), (met, out) = jax.lax.scan(period, (c0, C_rot0), jnp.arange(P))
     coeffs = jnp.roll(C_rot, -lay.h, axis=0) if lay.h else C_rot
-    finite = jnp.all(jnp.isfinite(met.max_abs_error)) & jnp.all(jnp.isfinite(c_end.q)) & jnp.all(jnp.isfinite(c_end.qd))
+    finite = (
+        jnp.all(jnp.isfinite(met.max_abs_error))
+        & jnp.all(jnp.isfinite(c_end.q))
+        & jnp.all(jnp.isfinite(c_end.qd))
+    )
     diverged = ~finite | jnp.any(met.max_abs_error > exp.divergence_threshold)
     trace = Trace(*out) if exp.trace else None
     return SimResult(metrics=met, diverged=diverged, coeffs=coeffs, trace=trace)

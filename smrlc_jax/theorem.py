@@ -25,10 +25,10 @@ Gradients: every function is pure JAX and differentiable w.r.t. the gains and th
 c and σ_S are optimised on a grid, the optimiser is found by argmax, its grid coordinates are
 passed through ``stop_gradient`` and the result is evaluated again there. The gradient is
 therefore the partial derivative at the optimal grid coordinates held fixed (the coordinates
-are u = c/λ_min(Λ) and v = log10(σ_S/σ_ref) with σ_ref = k_m λ_min(Λ), so c and σ_S move with Λ
-and K as the grid does). This is the exact derivative of the grid-optimised bound wherever the
-grid argmax does not switch, and by the envelope theorem it equals the derivative of the true
-optimum to the grid's resolution when that optimum is interior and unique.
+are w = logit(c/λ_min(Λ)) and v = log10(σ_S/σ_ref) with σ_ref = k_m λ_min(Λ), so c and σ_S
+move with Λ and K as the grid does). This is the exact derivative of the grid-optimised bound
+wherever the grid argmax does not switch, and by the envelope theorem it equals the derivative
+of the true optimum to the grid's resolution when that optimum is interior and unique.
 """
 
 from __future__ import annotations
@@ -72,15 +72,17 @@ class BoundInputs(NamedTuple):
 
 @dataclass(frozen=True)
 class BoundResult:
-    """The bound of one convention; a pytree (``convention`` is static), all leaves scalars.
+    """The bound of one convention; a pytree (``convention`` is static), leaves scalars but R.
 
     R: (3, 3), the matrix of Eq. 28 (R_S for ``sound``), acting on (‖s‖, ‖e‖, ‖ξ‖).
-    R_positive_definite: bool. valid: bool, R positive definite and γ > 0 (else γ = 0 and
-    ultimate_bound = inf). sigma_d, sigma_tau, sigma_beta: Eq. 29 (for ``sound``, the diagonal of
-    γD). gamma: the rate of V̇ ≤ −2γV + ε (Eq. 31), 1/s. epsilon: ε of Eq. 31 (units of V̇).
-    ultimate_bound: limsup ‖e‖ in the joint units (inf when not valid). sigma_s: the σ_S used,
-    given or optimised. c, rho: the ξ weight and ‖e‖² ≤ 2V_S/(σ_S ρ) factor (``sound`` only,
-    else None).
+    R_positive_definite: bool, from the eigenvalues of R. valid: bool, γ > 0 (with 0 < c <
+    λ_min(Λ) for sound), which is equivalent to R positive definite (the two agree up to
+    rounding at the boundary); when not valid, γ = 0 and ultimate_bound = inf.
+    sigma_d, sigma_tau, sigma_beta: Eq. 29 (for ``sound``, the diagonal of γD). gamma: the rate
+    of V̇ ≤ −2γV + ε (Eq. 31), 1/s. epsilon: ε of Eq. 31 (units of V̇). ultimate_bound:
+    limsup ‖e‖ in the joint units (inf when not valid). sigma_s: the σ_S used, given or
+    optimised. c, rho: the ξ weight and the factor of ‖e‖² ≤ 2V_S/(σ_S ρ) (``sound`` only, else
+    None).
     """
 
     convention: str
@@ -255,7 +257,7 @@ def _evaluate(convention, gains: Gains, inputs: BoundInputs, sigma, c) -> BoundR
         g_raw = jnp.linalg.eigvalsh(Li @ R @ Li.T)[0]
         rho = _rho(gains, c)
         pd = jnp.linalg.eigvalsh(R)[0] > 0
-        valid = pd & c_ok & (sigma > 0) & (g_raw > 0) & (rho > 0)
+        valid = c_ok & (sigma > 0) & (g_raw > 0) & (rho > 0)
         g = jnp.where(valid, g_raw, 0.0)
         g_safe = jnp.where(valid, g_raw, 1.0)
         denom = g_safe * sigma * jnp.where(valid, rho, 1.0)
@@ -265,7 +267,7 @@ def _evaluate(convention, gains: Gains, inputs: BoundInputs, sigma, c) -> BoundR
         R = _R_printed(convention, ev, inputs, sigma, r11)
         g_raw = _gamma_printed(R, inputs.lambda_max_M, sigma)
         pd = jnp.linalg.eigvalsh(R)[0] > 0
-        valid = pd & (sigma > 0) & (g_raw > 0)
+        valid = (sigma > 0) & (g_raw > 0)
         g = jnp.where(valid, g_raw, 0.0)
         g_safe = jnp.where(valid, g_raw, 1.0)
         denom = 2 * g_safe if convention == "paper" else g_safe * sigma
@@ -352,6 +354,8 @@ def bound(
         raise ValueError(f"n_grid = {n_grid}; give at least 2 points per grid axis")
     if n_refine < 0:
         raise ValueError(f"n_refine = {n_refine}; give 0 or more refinement stages")
+    if c is not None and convention != "sound":
+        raise ValueError(f"c is a parameter of the sound convention only, not of {convention!r}")
     dtype = _dtype(gains)
     gains = Gains(*(jnp.asarray(g, dtype) for g in gains))
     inputs = BoundInputs(
@@ -535,7 +539,7 @@ def check_skew_symmetry(mass_matrix, coriolis, qs, qds) -> SkewSymmetryCheck:
         scale = jnp.linalg.norm(Mdot, 2) + 2 * jnp.linalg.norm(C, 2)
         return quad, jnp.max(jnp.abs(sym)), scale
 
-    quad, sym, scale = jax.vmap(one)(jnp.asarray(qs), jnp.asarray(qds))
+    quad, sym, scale = jax.jit(jax.vmap(one))(jnp.asarray(qs), jnp.asarray(qds))
     top = jnp.max(scale)
     tiny = jnp.finfo(top.dtype).tiny
     return SkewSymmetryCheck(jnp.max(quad) / jnp.maximum(top, tiny), jnp.max(sym), top)
@@ -543,7 +547,8 @@ def check_skew_symmetry(mass_matrix, coriolis, qs, qds) -> SkewSymmetryCheck:
 
 def lambda_max_M(mass_matrix, qs) -> jnp.ndarray:
     """λ_max(M) over samples: max_k of the largest eigenvalue of M(q_k); qs: (S, n). Scalar."""
-    return jnp.max(jax.vmap(lambda q: jnp.linalg.eigvalsh(mass_matrix(q))[-1])(jnp.asarray(qs)))
+    top = jax.jit(jax.vmap(lambda q: jnp.linalg.eigvalsh(mass_matrix(q))[-1]))
+    return jnp.max(top(jnp.asarray(qs)))
 
 
 class Condition3Fit(NamedTuple):

@@ -81,7 +81,9 @@ class Circle:
     def position(self, t):
         s = _trapezoid_arc(t, 2 * np.pi * self.radius, self.T, self.v_max)
         phi = s / self.radius
-        return _embed(self.center, self.plane, self.radius * jnp.cos(phi), self.radius * jnp.sin(phi))
+        return _embed(
+            self.center, self.plane, self.radius * jnp.cos(phi), self.radius * jnp.sin(phi)
+        )
 
 
 @dataclass(frozen=True)
@@ -162,7 +164,9 @@ def reference(path, plant, dt: float) -> Reference:
 
         def derivs(t):
             q, qd = jax.jvp(f, (t,), (jnp.ones_like(t),))
-            _, qdd = jax.jvp(lambda x: jax.jvp(f, (x,), (jnp.ones_like(x),))[1], (t,), (jnp.ones_like(t),))
+            _, qdd = jax.jvp(
+                lambda x: jax.jvp(f, (x,), (jnp.ones_like(x),))[1], (t,), (jnp.ones_like(t),)
+            )
             return q, qd, qdd
 
         t = jnp.arange(S, dtype=jnp.float64) * dt

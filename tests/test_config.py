@@ -77,7 +77,9 @@ def test_paper_values_in_configs_match_paper_data():
         assert cfg.experiment.learning.N == paper["learning"]["N"]
         assert cfg.experiment.learning.kernel_span == paper["learning"]["kernel_span"]
     circle = config.load().experiment.path
-    assert (circle.radius, circle.T, circle.v_max) == tuple(paper["circle"][k] for k in ("radius", "T", "v_max"))
+    assert (circle.radius, circle.T, circle.v_max) == tuple(
+        paper["circle"][k] for k in ("radius", "T", "v_max")
+    )
 
 
 def test_simulate_cli_json_contract(tmp_path, capsys):
@@ -90,7 +92,17 @@ def test_simulate_cli_json_contract(tmp_path, capsys):
     path = _write(tmp_path, raw)
     assert main(["simulate", "--config", str(path), "--periods", "2", "--out", str(out)]) == 0
     rec = json.loads(out.read_text())
-    for key in ("config", "versions", "controller", "joint_names", "dt", "period_s", "periods", "diverged", "per_period"):
+    for key in (
+        "config",
+        "versions",
+        "controller",
+        "joint_names",
+        "dt",
+        "period_s",
+        "periods",
+        "diverged",
+        "per_period",
+    ):
         assert key in rec
     pp = rec["per_period"]
     assert len(pp["max_abs_error"]) == 2 and len(pp["max_abs_error"][0]) == 3

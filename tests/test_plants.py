@@ -76,7 +76,9 @@ def test_solve_spd_matches_numpy():
         A = rng.normal(size=(n, n))
         A = A @ A.T + n * np.eye(n)
         b = rng.normal(size=n)
-        np.testing.assert_allclose(solve_spd(jnp.asarray(A), jnp.asarray(b)), np.linalg.solve(A, b), rtol=1e-4)
+        np.testing.assert_allclose(
+            solve_spd(jnp.asarray(A), jnp.asarray(b)), np.linalg.solve(A, b), rtol=1e-4
+        )
 
 
 def test_integrators_converge_to_each_other():

@@ -22,7 +22,15 @@ NODAL_MESSNER_RTOL = 0.05  # nodal interpolation of Î against Î on the full gr
 
 def _run(cfg, exp=None, **kw):
     exp = exp or cfg.experiment
-    return simulate_jit(exp, cfg.gains, cfg.plant_params, cfg.nominal_params, cfg.disturbance, jax.random.key(0), **kw)
+    return simulate_jit(
+        exp,
+        cfg.gains,
+        cfg.plant_params,
+        cfg.nominal_params,
+        cfg.disturbance,
+        jax.random.key(0),
+        **kw,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -47,22 +55,40 @@ def _np_dict(params):
     ],
 )
 def test_matches_numpy_reference_float64(controller, law, extra):
-    cfg = small_config(experiment={"controller": controller}, learning={"law": law}, controller=extra)
+    cfg = small_config(
+        experiment={"controller": controller}, learning={"law": law}, controller=extra
+    )
     with jax.enable_x64(True):
         exp = dataclasses.replace(cfg.experiment, dtype="float64")
         res = _run(cfg, exp)
         ref = reference(exp.path, exp.plant, exp.dt)
-        tables = npref.learning_tables(law, exp.T, exp.dt, exp.a, exp.learning.N, exp.learning.kernel_slope)
+        tables = npref.learning_tables(
+            law, exp.T, exp.dt, exp.a, exp.learning.N, exp.learning.kernel_slope
+        )
         out = npref.simulate_loop(
-            ref.q, ref.qd, ref.qdd, _np_dict(cfg.plant_params), _np_dict(cfg.nominal_params),
+            ref.q,
+            ref.qd,
+            ref.qdd,
+            _np_dict(cfg.plant_params),
+            _np_dict(cfg.nominal_params),
             {k: np.asarray(v) for k, v in cfg.gains._asdict().items()},
-            controller=controller, law_tables=tables, periods=exp.periods, dt=exp.dt, a=exp.a,
-            substeps=exp.substeps, delay=exp.delay, reaching=exp.reaching,
+            controller=controller,
+            law_tables=tables,
+            periods=exp.periods,
+            dt=exp.dt,
+            a=exp.a,
+            substeps=exp.substeps,
+            delay=exp.delay,
+            reaching=exp.reaching,
             smc_scaling="normalised" if exp.smc_scaling == "normalized" else "literal",
         )
     for name in ("max_abs_error", "rms_error", "rms_s", "max_abs_torque"):
-        np.testing.assert_allclose(getattr(res.metrics, name), out[name], rtol=REF_RTOL_F64, err_msg=name)
-    np.testing.assert_allclose(np.asarray(res.metrics.ee_max_error) * 1e3, out["ee_max_error_mm"], rtol=REF_RTOL_F64)
+        np.testing.assert_allclose(
+            getattr(res.metrics, name), out[name], rtol=REF_RTOL_F64, err_msg=name
+        )
+    np.testing.assert_allclose(
+        np.asarray(res.metrics.ee_max_error) * 1e3, out["ee_max_error_mm"], rtol=REF_RTOL_F64
+    )
 
 
 def test_jit_equals_no_jit(small):
@@ -76,10 +102,19 @@ def test_jit_equals_no_jit(small):
 def test_vmap_equals_loop(small):
     scales = jnp.array([0.5, 1.0, 2.0])
     batch = jax.vmap(lambda s: small.plant_params._replace(b=small.plant_params.b * s))(scales)
-    f = jax.jit(jax.vmap(lambda p: simulate(small.experiment, small.gains, p, small.nominal_params)))
+    f = jax.jit(
+        jax.vmap(lambda p: simulate(small.experiment, small.gains, p, small.nominal_params))
+    )
     rb = f(batch)
     for i, s in enumerate(scales):
-        ri = _run(small.__class__(**{**small.__dict__, "plant_params": small.plant_params._replace(b=small.plant_params.b * s)}))
+        ri = _run(
+            small.__class__(
+                **{
+                    **small.__dict__,
+                    "plant_params": small.plant_params._replace(b=small.plant_params.b * s),
+                }
+            )
+        )
         np.testing.assert_allclose(rb.metrics.max_abs_error[i], ri.metrics.max_abs_error, rtol=1e-5)
 
 
@@ -101,8 +136,15 @@ def test_banded_equals_dense(small):
 
 def test_nodal_close_to_messner(small):
     rn = _run(small)
-    rm = _run(small, dataclasses.replace(small.experiment, learning=dataclasses.replace(small.experiment.learning, law="messner")))
-    np.testing.assert_allclose(rn.metrics.ee_max_error, rm.metrics.ee_max_error, rtol=NODAL_MESSNER_RTOL)
+    rm = _run(
+        small,
+        dataclasses.replace(
+            small.experiment, learning=dataclasses.replace(small.experiment.learning, law="messner")
+        ),
+    )
+    np.testing.assert_allclose(
+        rn.metrics.ee_max_error, rm.metrics.ee_max_error, rtol=NODAL_MESSNER_RTOL
+    )
 
 
 def test_default_experiment_learns():
@@ -144,7 +186,9 @@ def test_gradient_matches_finite_differences():
 
         def loss(kscale):
             g = cfg.gains._replace(K=cfg.gains.K * kscale, K_L=cfg.gains.K_L * kscale)
-            return jnp.sum(simulate(exp, g, cfg.plant_params, cfg.nominal_params).metrics.rms_error[-1])
+            return jnp.sum(
+                simulate(exp, g, cfg.plant_params, cfg.nominal_params).metrics.rms_error[-1]
+            )
 
         x = jnp.asarray(1.0)
         g = jax.jit(jax.grad(loss))(x)
@@ -152,3 +196,9 @@ def test_gradient_matches_finite_differences():
         f = jax.jit(loss)
         fd = (f(x + h) - f(x - h)) / (2 * h)
     np.testing.assert_allclose(g, fd, rtol=1e-4)
+
+
+def test_rolled_equals_unrolled(small):
+    rr = _run(small, dataclasses.replace(small.experiment, loop="rolled"))
+    ru = _run(small, dataclasses.replace(small.experiment, loop="unrolled"))
+    np.testing.assert_allclose(rr.metrics.max_abs_error, ru.metrics.max_abs_error, rtol=1e-5)

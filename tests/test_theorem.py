@@ -176,7 +176,8 @@ def test_sound_gamma_never_exceeds_slow_pole(objective):
             K_L=1.0,
             delta=0.01,
         )
-        inputs = BoundInputs(*rng.uniform([0.1, 0.0, 0.0, 0.1], [5.0, 0.5, 0.5, 10.0]))
+        low, high = [0.1, 0.0, 0.0, 0.1], [5.0, 0.5, 0.5, 10.0]
+        inputs = BoundInputs(*(float(x) for x in rng.uniform(low, high)))
         r = bound(gains, inputs, "sound", objective=objective)
         cap = float(np.min(np.abs(slow_sliding_pole(gains))))
         assert float(r.gamma) <= cap * (1 + RTOL_F32), (float(r.gamma), cap)

@@ -12,7 +12,10 @@ from smrlc_jax.trajectory import Circle, JointCosine, Square, reference, steps_p
 FD_TOL = 1e-6  # float64 central differences at dt = 1 ms of a C¹ path (|q⃛| ≲ 1)
 
 
-@pytest.mark.parametrize("path,plant", [(Circle(), RTZ), (Square(), RTZ), (Circle(center=(0.45, 0.2, 0.0), plane="xy"), PLANAR2)])
+@pytest.mark.parametrize(
+    "path,plant",
+    [(Circle(), RTZ), (Square(), RTZ), (Circle(center=(0.45, 0.2, 0.0), plane="xy"), PLANAR2)],
+)
 def test_derivatives_and_periodicity(path, plant):
     ref = reference(path, plant, 1e-3)
     dt = 1e-3

@@ -7,6 +7,7 @@ feedforward ŵ_d of SMRLC comes from ``smrlc_jax.control.learning``.
 from __future__ import annotations
 
 from smrlc_jax.control.sliding import reaching_law
+from smrlc_jax.plants.base import matvec
 
 CONTROLLERS = ("pd", "smc", "smrlc")
 SMC_SCALINGS = ("literal", "normalized")
@@ -35,8 +36,7 @@ def smc(plant, nominal, gains, q, qd, s, e, e_dot, qdd_d, reaching: str, scaling
     M_hat = plant.mass_matrix(nominal, q)
     comp = plant.bias(nominal, q, qd) + plant.friction(nominal, qd)
     if scaling == "literal":
-        return M_hat @ (acc - reach) + comp
+        return matvec(M_hat, acc - reach) + comp
     if scaling == "normalized":
-        return M_hat @ acc - reach + comp
+        return matvec(M_hat, acc) - reach + comp
     raise ValueError(f"unknown SMC scaling {scaling!r}; allowed: {list(SMC_SCALINGS)}")
-

@@ -51,12 +51,17 @@ class Plant:
 
     def bias(self, p, q, qd):
         """C(q, q̇) q̇ + G(q), shape (n,)."""
-        return self.coriolis(p, q, qd) @ qd + self.gravity(p, q)
+        return matvec(self.coriolis(p, q, qd), qd) + self.gravity(p, q)
 
     def acceleration(self, p, q, qd, u):
         """q̈ = M(q)⁻¹ (u − C q̇ − G − f(q̇)), shape (n,); u includes any external torque."""
         rhs = u - self.bias(p, q, qd) - self.friction(p, qd)
         return solve_spd(self.mass_matrix(p, q), rhs)
+
+
+def matvec(A, x):
+    """A x for a small (n, n) A as a fused multiply-and-sum (a dot call costs more at n ≤ 8)."""
+    return jnp.sum(A * x[..., None, :], axis=-1)
 
 
 def solve_spd(A, b):

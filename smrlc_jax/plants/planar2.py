@@ -64,7 +64,9 @@ def coriolis(p: Planar2Params, q, qd):
 def potential(p: Planar2Params, q):
     """U(q) = g (m1 lc1 sin q1 + m2 (l1 sin q1 + lc2 sin(q1+q2))) (J)."""
     lc1, lc2, _, _ = _inertias(p)
-    return p.g * (p.m1 * lc1 * jnp.sin(q[0]) + p.m2 * (p.l1 * jnp.sin(q[0]) + lc2 * jnp.sin(q[0] + q[1])))
+    return p.g * (
+        p.m1 * lc1 * jnp.sin(q[0]) + p.m2 * (p.l1 * jnp.sin(q[0]) + lc2 * jnp.sin(q[0] + q[1]))
+    )
 
 
 def gravity(p: Planar2Params, q):

@@ -50,7 +50,9 @@ def mass_matrix(p: RTZParams, q):
     """M(q) = diag(I1 + I2 + (M3+M4)R², M3+M4, M4 + m_z) (kg m², kg, kg); shape (3, 3)."""
     m34 = p.M3 + p.M4
     R = q[1]
-    return jnp.diag(jnp.stack([p.I1 + p.I2 + m34 * R**2, m34 + 0.0 * R, p.M4 + p.m_z_extra + 0.0 * R]))
+    return jnp.diag(
+        jnp.stack([p.I1 + p.I2 + m34 * R**2, m34 + 0.0 * R, p.M4 + p.m_z_extra + 0.0 * R])
+    )
 
 
 def coriolis(p: RTZParams, q, qd):

@@ -1,0 +1,466 @@
+"""``smrlc reproduce``: the paper's experiments, its figures, and a verdict on each of its claims.
+
+Runs the circle and the square (``data/reproduce.toml`` names their experiment files) with
+SMRLC (sgn, and the boundary layer of Eq. 36), the literal and the torque-normalised SMC, and
+PD; draws the figures that correspond to the paper's Figs. 8-14 and a per-period max-error plot;
+evaluates the claims of THEORY §6 (``smrlc_jax.claims``); writes ``claims.json``,
+``claims.md``, ``summary.json`` and ``figures/*.png`` into the output folder.
+
+``--sensitivity`` re-runs everything with each group of assumed parameters (friction, masses,
+the SMC's model error, Δt) scaled by the plan's factor either way and reports which claims keep
+their verdict (``sensitivity.json``, ``sensitivity.md``). Parameter variants share one compiled,
+vmapped simulation per run; each Δt is compiled anew.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+OUT_DEFAULT = "results/reproduce"
+
+RUNS = {
+    "smrlc": ("smrlc", {"reaching": "sign"}),
+    "smrlc_boundary": ("smrlc", {"reaching": "boundary"}),
+    "smc_literal": ("smc", {"smc_scaling": "literal"}),
+    "smc_normalized": ("smc", {"smc_scaling": "normalized"}),
+    "pd": ("pd", {}),
+}
+"""Run label → (controller, [controller] overrides). The labels are those ``claims.evaluate`` reads."""
+
+LABELS = {
+    "smrlc": "SMRLC (Eq. 20, sgn)",
+    "smrlc_boundary": "SMRLC, boundary layer (Eq. 36)",
+    "smc_literal": "SMC, literal (Eqs. 37-39)",
+    "smc_normalized": "SMC, torque-normalised",
+    "pd": "PD",
+}
+
+_PLANE_AXES = {"xy": (0, 1), "yz": (1, 2), "xz": (0, 2)}
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--out", default=OUT_DEFAULT, help=f"output folder (default {OUT_DEFAULT})")
+    p.add_argument("--force", action="store_true", help="replace results already in the folder")
+    p.add_argument("--periods", type=int, help="periods per run (default: the experiment files', 10)")
+    p.add_argument("--dtype", choices=["float32", "float64"], help="floating-point precision")
+    p.add_argument(
+        "--sensitivity",
+        action="store_true",
+        help="also vary the assumed friction, masses, SMC model error and Δt (slower)",
+    )
+    p.add_argument("--jobs", type=int, help="simulations compiled in parallel (default: CPU count)")
+
+
+def read_plan() -> dict:
+    """``data/reproduce.toml``: the experiment files and the sensitivity plan."""
+    from smrlc_jax import config
+
+    return config.read_toml(config.DATA_DIR / "reproduce.toml")
+
+
+def read_paper() -> dict:
+    """``data/paper/liu_lee_2000.toml``: the paper's numbers, claims and figure captions."""
+    from smrlc_jax import config
+
+    return config.read_toml(config.DATA_DIR / "paper" / "liu_lee_2000.toml")
+
+
+def run_configs(plan: dict, *, periods=None, dtype=None, dt=None) -> dict:
+    """{trajectory: {run label: Config}} for every run of the reproduction."""
+    from smrlc_jax import config
+
+    out = {}
+    for name, rel in plan["trajectories"].items():
+        ex = {k: v for k, v in (("periods", periods), ("dtype", dtype)) if v is not None}
+        tm = {"dt": dt} if dt is not None else {}
+        out[name] = {
+            label: config.load(
+                config.DATA_DIR / rel, experiment={**ex, "controller": ctrl}, controller=dict(ct), timing=tm
+            )
+            for label, (ctrl, ct) in RUNS.items()
+        }
+    return out
+
+
+def param_variants(params, nominal, sens: dict) -> dict:
+    """{variant: (true params, SMC's nominal params, description)}, ``baseline`` first.
+
+    Friction and mass groups scale the robot and the SMC's model together; ``model_error``
+    scales the nominal model's deviation from the robot (clipped at zero); see
+    ``data/reproduce.toml``.
+    """
+    from smrlc_jax.config import ConfigError
+
+    f = float(sens["factor"])
+    for group in ("friction", "masses", "model_error"):
+        bad = sorted(set(sens[group]) - set(params._fields))
+        if bad:
+            raise ConfigError(f"[sensitivity].{group} names {bad}; the plant's parameters are {list(params._fields)}")
+    out = {"baseline": (params, nominal, "the defaults of the experiment files")}
+    scales = ((1 / f, f"/{f:g}"), (f, f"*{f:g}"))
+
+    def scaled(p, keys, s):
+        return p._replace(**{k: np.asarray(getattr(p, k), dtype=np.float64) * s for k in keys})
+
+    for group in ("friction", "masses"):
+        keys = sens[group]
+        for s, tag in scales:
+            desc = f"{group} ({', '.join(keys)}) of the robot and of the SMC's model × {s:g}"
+            out[group + tag] = (scaled(params, keys, s), scaled(nominal, keys, s), desc)
+    keys = sens["model_error"]
+    for s, tag in scales:
+        nom = nominal._replace(
+            **{
+                k: np.maximum(0.0, np.asarray(getattr(params, k)) + s * (np.asarray(getattr(nominal, k)) - np.asarray(getattr(params, k))))
+                for k in keys
+            }
+        )
+        desc = f"the SMC's model error × {s:g} (nominal = true + {s:g}·(nominal − true) for {', '.join(keys)})"
+        out["model_error" + tag] = (params, nom, desc)
+    return out
+
+
+@functools.cache
+def _batched(exp):
+    """``simulate`` for one Experiment, vmapped over (true params, nominal params); compiled once."""
+    import jax
+
+    from smrlc_jax.sim import simulate
+
+    return jax.jit(jax.vmap(functools.partial(simulate, exp), in_axes=(None, 0, 0, None, None)))
+
+
+def _simulate_batch(cfg, variants: list[tuple]):
+    """Run one config over stacked parameter variants; NumPy (metrics, diverged, trace)."""
+    import jax
+
+    exp = dataclasses.replace(cfg.experiment, trace=True)
+    stack = lambda trees: jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *trees)
+    params = stack([v[0] for v in variants])
+    nominal = stack([v[1] for v in variants])
+    res = _batched(exp)(cfg.gains, params, nominal, cfg.disturbance, jax.random.key(cfg.seed))
+    return jax.device_get((res.metrics, res.diverged, res.trace))
+
+
+def _ee_error(exp, q: np.ndarray) -> np.ndarray:
+    """‖FK(q) − FK(q_d)‖ at every step, q: (P, S, n) → (P, S) (m), in float64."""
+    import jax
+    import jax.numpy as jnp
+
+    from smrlc_jax import trajectory as traj
+
+    ref = traj.reference(exp.path, exp.plant, exp.dt)
+    fk = jax.vmap(exp.plant.forward_kinematics)
+    with jax.enable_x64(True):
+        p_d = np.asarray(fk(jnp.asarray(ref.q, dtype=jnp.float64)))
+        p = np.asarray(fk(jnp.asarray(q.reshape(-1, q.shape[-1]), dtype=jnp.float64)))
+    p = p.reshape(q.shape[:2] + p.shape[-1:])
+    return np.linalg.norm(p - p_d[None], axis=-1), p, p_d
+
+
+def _corner_times(path) -> tuple[float, ...]:
+    from smrlc_jax import trajectory as traj
+
+    if isinstance(path, traj.Square):
+        return tuple(k * path.T / 4 for k in range(4))
+    return ()
+
+
+def _run_data(exp, met, diverged, tr, i):
+    """(RunData for the claims, full traces for the figures) of batch member i."""
+    from smrlc_jax.claims import RunData
+
+    q = np.asarray(tr.q[i])
+    ee, p, p_d = _ee_error(exp, q)
+    rd = RunData(
+        joint_names=tuple(exp.plant.joint_names),
+        dt=exp.dt,
+        T=exp.T,
+        max_abs_error=np.asarray(met.max_abs_error[i], dtype=np.float64),
+        rms_s=np.asarray(met.rms_s[i], dtype=np.float64),
+        ee_error=ee,
+        e=np.asarray(tr.e[i]),
+        u=np.asarray(tr.u[i]),
+        diverged=bool(diverged[i]),
+        corner_times=_corner_times(exp.path),
+    )
+    full = {"p": p, "p_d": p_d, "s": np.asarray(tr.s[i]), "plane": exp.path.plane}
+    return rd, full
+
+
+def _sim_result(met, diverged, i):
+    from smrlc_jax.sim import Metrics, SimResult
+
+    return SimResult(Metrics(*(np.asarray(x[i]) for x in met)), bool(diverged[i]), None, None)
+
+
+def simulate_all(jobs: list[tuple], n_jobs: int | None = None) -> list:
+    """Run (config, variants) jobs, several compiling at once (XLA compiles outside the GIL)."""
+    from smrlc_jax import trajectory as traj
+
+    for cfg, _ in jobs:  # tabulate each reference once, before the threads share the cache
+        traj.reference(cfg.experiment.path, cfg.experiment.plant, cfg.experiment.dt)
+    workers = max(1, min(len(jobs), n_jobs or os.cpu_count() or 1))
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(lambda job: _simulate_batch(*job), jobs))
+
+
+def _magnification(desired: np.ndarray, measured: np.ndarray) -> float | None:
+    """A 1-2-5 factor that makes the largest error about a tenth of the path's size, or None."""
+    err = float(np.max(np.linalg.norm(measured - desired, axis=-1)))
+    size = float(np.max(np.ptp(desired, axis=0)))
+    if not (np.isfinite(err) and err > 0):
+        return None
+    k = 0.1 * size / err
+    if k < 2:
+        return None
+    e10 = 10 ** np.floor(np.log10(k))
+    return float(max(m for m in (1, 2, 5) if m * e10 <= k) * e10)
+
+
+def make_figures(fig_dir: Path, runs: dict, full: dict, paper: dict) -> list[Path]:
+    """The figures of the reproduction from the baseline runs; returns the written paths."""
+    from smrlc_jax import plots
+
+    cap = paper["figures"]
+    files = []
+    c = runs["circle"]
+    iz, iR = c["smrlc"].joint("Z"), c["smrlc"].joint("R")
+
+    def signal(name, label, field, idx, scale):  # (P·S,) over the whole run
+        x = runs[name][label].e if field == "e" else full[name][label]["s"]
+        return scale * np.asarray(x)[..., idx].reshape(-1)
+
+    def smc_vs_smrlc(name, field, idx, scale):
+        return [
+            ("(a) sliding mode control", {LABELS[k]: signal(name, k, field, idx, scale) for k in ("smc_literal", "smc_normalized")}),
+            ("(b) the present method", {LABELS["smrlc"]: signal(name, "smrlc", field, idx, scale)}),
+        ]
+
+    def t_all(r):
+        return np.arange(r.e.shape[0] * r.e.shape[1]) * r.dt
+
+    for name, fig_no in (("circle", "8"), ("square", "12")):
+        r = runs[name]["smrlc"]
+        files.append(
+            plots.time_series(
+                t_all(r),
+                smc_vs_smrlc(name, "e", iz, 1e3),
+                fig_dir / f"fig{int(fig_no):02d}_{name}_z_error.png",
+                ylabel="e_Z (mm)",
+                title=f"Fig. {fig_no} ({name}): {cap[fig_no]}",
+                period=r.T,
+            )
+        )
+    files.append(
+        plots.time_series(
+            t_all(c["smrlc"]),
+            smc_vs_smrlc("circle", "s", iR, 1e3),
+            fig_dir / "fig09_circle_sliding_R.png",
+            ylabel="s_R (mm/s)",
+            title=f"Fig. 9 (circle): {cap['9']}",
+            period=c["smrlc"].T,
+        )
+    )
+    for name, first, fifth in (("circle", "10", "11"), ("square", "13", "14")):
+        f = full[name]["smrlc"]
+        ax = _PLANE_AXES[f["plane"]]
+        labels = tuple(f"{'XYZ'[i]} (m)" for i in ax)
+        P = f["p"].shape[0]
+        for fig_no, period in ((first, 1), (fifth, min(5, P))):
+            d, m = f["p_d"][:, ax], f["p"][period - 1][:, ax]
+            note = "" if (fig_no == first or period == 5) else f" (only {P} periods run: period {period})"
+            files.append(
+                plots.path_tracking(
+                    d,
+                    m,
+                    fig_dir / f"fig{fig_no}_{name}_{f['plane']}_period{period}.png",
+                    axis_labels=labels,
+                    title=f"Fig. {fig_no}: {cap[fig_no]}{note}; SMRLC, period {period}",
+                    magnify=_magnification(d, m),
+                )
+            )
+    files.append(
+        plots.per_period(
+            [(name, {LABELS[k]: 1e3 * np.max(r.ee_error, axis=1) for k, r in tr.items()}) for name, tr in runs.items()],
+            fig_dir / "per_period_max_error.png",
+            ylabel="max end-effector error (mm)",
+            title="Per-period max end-effector error of every controller",
+        )
+    )
+    r, rb = c["smrlc"], c["smrlc_boundary"]
+    S = r.u.shape[1]
+    win = slice(int(0.2 * S), int(0.3 * S))
+    t_win = np.arange(S)[win] * r.dt
+    files.append(
+        plots.time_series(
+            t_win,
+            [
+                ("sgn(s) (Eq. 20)", {LABELS["smrlc"]: r.u[-1, win, iR]}),
+                ("boundary layer s/(|s| + δ) (Eq. 36)", {LABELS["smrlc_boundary"]: rb.u[-1, win, iR]}),
+            ],
+            fig_dir / "boundary_layer_torque_R.png",
+            ylabel="u_R (N)",
+            title="Circle, last period: R-axis force with and without the boundary layer (claim 9)",
+            xlabel="t within the period (s)",
+        )
+    )
+    return files
+
+
+def _verdict(rec) -> str:
+    if rec["passed"]:
+        return "PASS"
+    return "n/e" if not rec["evaluable"] else "FAIL"
+
+
+def format_claims(records: list[dict]) -> str:
+    """The short table the command prints."""
+    lines = [f"{'id':<3} {'':5} claim (paper) — measured"]
+    for r in records:
+        lines.append(f"{r['id']:<3} {_verdict(r):5} {r['claim']} — {r['summary']}")
+    n = sum(r["passed"] for r in records)
+    lines.append(f"{n} of {len(records)} claims pass (n/e: not evaluable with this many periods)")
+    return "\n".join(lines)
+
+
+def _evaluate(cfgs, results_by_job, index, i, paper):
+    """Claims for batch member i, plus (runs, full traces) for the figures."""
+    from smrlc_jax.claims import evaluate
+
+    runs, full = {}, {}
+    for name, labels in cfgs.items():
+        runs[name], full[name] = {}, {}
+        for label, cfg in labels.items():
+            met, div, tr = results_by_job[index[(name, label)]]
+            runs[name][label], full[name][label] = _run_data(dataclasses.replace(cfg.experiment, trace=True), met, div, tr, i)
+    return evaluate(runs, paper), runs, full
+
+
+def run(args) -> int:
+    import jax
+
+    from smrlc_jax import claims as cl
+    from smrlc_jax.cli import UsageError
+    from smrlc_jax.results import (
+        check_writable,
+        provenance,
+        simulation_record,
+        write_atomic,
+        write_json,
+    )
+
+    t0 = time.perf_counter()
+    if args.periods is not None and args.periods < 1:
+        raise UsageError(f"--periods {args.periods} must be ≥ 1 (the paper's claims need 10)")
+    if args.jobs is not None and args.jobs < 1:
+        raise UsageError(f"--jobs {args.jobs} must be ≥ 1")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {str(out)!r} is a file; give a folder")
+    check_writable(out, force=args.force, is_dir=True)
+    if args.dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+
+    plan, paper = read_plan(), read_paper()
+    cfgs = run_configs(plan, periods=args.periods, dtype=args.dtype)
+    any_cfg = cfgs["circle"]["smrlc"]
+    P = any_cfg.experiment.periods
+    sens = plan["sensitivity"]
+    variants = (
+        param_variants(any_cfg.plant_params, any_cfg.nominal_params, sens)
+        if args.sensitivity
+        else {"baseline": (any_cfg.plant_params, any_cfg.nominal_params, "the defaults")}
+    )
+    n_runs = sum(len(v) for v in cfgs.values())
+    print(
+        f"reproduce: {n_runs} runs (circle and square × {', '.join(RUNS)}), {P} periods each"
+        + (f", {len(variants)} parameter variants" if args.sensitivity else "")
+    )
+    if P < 10:
+        print(f"note: {P} periods; claims that need more periods are reported as not evaluable")
+
+    jobs, index = [], {}
+    for name, labels in cfgs.items():
+        for label, cfg in labels.items():
+            index[(name, label)] = len(jobs)
+            jobs.append((cfg, list(variants.values())))
+    dt_cfgs = {}
+    if args.sensitivity and sens.get("dt", False):
+        f = float(sens["factor"])
+        for s, tag in ((1 / f, f"/{f:g}"), (f, f"*{f:g}")):
+            dt_cfgs["dt" + tag] = run_configs(plan, periods=args.periods, dtype=args.dtype, dt=any_cfg.experiment.dt * s)
+        for tag, cs in dt_cfgs.items():
+            for name, labels in cs.items():
+                for label, cfg in labels.items():
+                    index[(tag, name, label)] = len(jobs)
+                    jobs.append((cfg, [(cfg.plant_params, cfg.nominal_params, "")]))
+    results = simulate_all(jobs, args.jobs)
+    t_sim = time.perf_counter() - t0
+
+    records, runs, full = _evaluate(cfgs, results, index, 0, paper)
+    fig_dir = out / "figures"
+    figures = make_figures(fig_dir, runs, full, paper)
+
+    run_records = []
+    for name, labels in cfgs.items():
+        for label, cfg in labels.items():
+            met, div, _ = results[index[(name, label)]]
+            rec = simulation_record(cfg, _sim_result(met, div, 0))
+            run_records.append({"trajectory": name, "run": label, "description": LABELS[label], **rec})
+
+    written = []
+    written.append(write_json(out / "claims.json", records))
+    written.append(write_atomic(out / "claims.md", cl.claims_markdown(records)))
+
+    if args.sensitivity:
+        verdicts = {"baseline": records}
+        names = list(variants)
+        for i, v in enumerate(names[1:], start=1):
+            verdicts[v] = _evaluate(cfgs, results, index, i, paper)[0]
+        for tag, cs in dt_cfgs.items():
+            sub = {k: v for k, v in index.items() if k[0] == tag}
+            sub_index = {(n, lab): j for (_, n, lab), j in sub.items()}
+            verdicts[tag] = _evaluate(cs, results, sub_index, 0, paper)[0]
+        desc = {v: variants[v][2] for v in names}
+        desc.update({tag: f"sampling time Δt = {cs['circle']['smrlc'].experiment.dt * 1e3:g} ms" for tag, cs in dt_cfgs.items()})
+        rows = cl.robustness(verdicts)
+        written.append(write_json(out / "sensitivity.json", {"descriptions": desc, "robustness": rows, "claims": verdicts}))
+        written.append(write_atomic(out / "sensitivity.md", cl.robustness_markdown(rows, desc)))
+    elif args.force:
+        for stale in ("sensitivity.json", "sensitivity.md"):
+            (out / stale).unlink(missing_ok=True)
+
+    wall = time.perf_counter() - t0
+    summary = {
+        "command": "smrlc reproduce",
+        "periods": P,
+        "sensitivity": bool(args.sensitivity),
+        "provenance": provenance(config={n: labels["smrlc"].resolved for n, labels in cfgs.items()}, seed=any_cfg.seed),
+        "plan": plan,
+        "paper_data": "data/paper/liu_lee_2000.toml",
+        "runs": run_records,
+        "claims": {"passed": sum(r["passed"] for r in records), "total": len(records), "file": "claims.json"},
+        "files": sorted(str(p.relative_to(out)) for p in [*written, *figures]),
+        "wall_s": {"simulation": t_sim, "total": wall},
+    }
+    write_json(out / "summary.json", summary)
+
+    print(format_claims(records))
+    if args.sensitivity:
+        robust = [r["id"] for r in rows if r["robust"]]
+        fragile = [f"{r['id']} ({', '.join(r['flips'])})" for r in rows if not r["robust"]]
+        print(f"sensitivity: robust {', '.join(robust) or 'none'}; verdict changes: {'; '.join(fragile) or 'none'}")
+    print(
+        f"wrote {out}/: claims.md, claims.json, summary.json"
+        + (", sensitivity.md, sensitivity.json" if args.sensitivity else "")
+        + f", figures/ ({len(figures)} PNG) in {wall:.0f} s"
+    )
+    return 0

@@ -1,0 +1,307 @@
+"""Batched Monte-Carlo runs: ``simulate`` vmapped over samples, in chunks, sharded over devices.
+
+One program per (experiment, spec, chunk size, devices): a chunk of sample indices goes in, the
+per-sample ``Metrics`` and ``diverged`` flags come out. Inside it each device vmaps
+``simulate`` over its share of the chunk (``shard_map`` over a 1-D mesh ``("samples",)``); each
+sample draws its parameters and disturbance from ``fold_in(key, index)``, so a sample's result
+depends on its index and the seed only, not on the chunk size or the device count.
+
+Chunks keep memory bounded: only the current chunk's carries live on the devices, and only
+metrics (no traces) come back. The same code runs on one CPU, one GPU and N devices of one host;
+for several hosts, start every process with ``jax.distributed.initialize()``: ``jax.devices()``
+then lists all hosts' devices, the mesh spans them, and each host feeds the same index chunk
+(the program is SPMD); results come back with ``jax.experimental.multihost_utils
+.process_allgather``. That path is not exercised by the tests.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import replace
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from smrlc_jax.disturbance import (
+    Amplitudes,
+    MonteCarloSpec,
+    plant_for,
+    sample_key,
+    sample_one,
+    simulation_key,
+)
+from smrlc_jax.gains import Gains
+from smrlc_jax.sim import Experiment, Metrics, simulate
+
+AXIS = "samples"
+
+PER_DEVICE_CHUNK = {"cpu": 256, "gpu": 16384, "tpu": 16384}
+"""Default samples per device and chunk: where throughput stops growing (benchmarks/RESULTS.md)
+on CPU; on accelerators a start that the memory check below shrinks when it must."""
+
+MEMORY_FRACTION = 0.5
+"""Share of the free memory of a device that one chunk may use."""
+
+
+class Batch(NamedTuple):
+    """Per-sample results (host NumPy), leading axis B = number of samples."""
+
+    metrics: Metrics  # leaves (B, P, n); ee_max_error (B, P)
+    diverged: np.ndarray  # (B,) bool
+    index: np.ndarray  # (B,) int64 sample indices
+
+
+def mesh_for(devices=None) -> Mesh:
+    """A 1-D mesh ``("samples",)`` over ``devices`` (default: all of ``jax.devices()``)."""
+    return Mesh(np.array(jax.devices() if devices is None else list(devices)), (AXIS,))
+
+
+def run_experiment(exp: Experiment, spec: MonteCarloSpec) -> Experiment:
+    """``exp`` on the plant the samples need (Stribeck-wrapped when the spec has that term)."""
+    plant = plant_for(spec, exp.plant)
+    return exp if plant is exp.plant else replace(exp, plant=plant)
+
+
+def _one(exp, spec, gains, amplitudes, plant_params, nominal_params, key, index):
+    k = sample_key(key, index)
+    dtype = jnp.dtype(exp.dtype)
+    plant, nominal, dist = sample_one(spec, k, plant_params, nominal_params, amplitudes, dtype)
+    res = simulate(exp, gains, plant, nominal, dist, simulation_key(k))
+    return res.metrics, res.diverged
+
+
+def _program(exp, spec, mesh, gains, amplitudes, plant_params, nominal_params, key, indices):
+    def local(gains, amplitudes, plant_params, nominal_params, key, indices):
+        one = lambda i: _one(exp, spec, gains, amplitudes, plant_params, nominal_params, key, i)
+        return jax.vmap(one)(indices)
+
+    rep = P()
+    return jax.shard_map(
+        local,
+        mesh=mesh,
+        in_specs=(rep, rep, rep, rep, rep, P(AXIS)),
+        out_specs=P(AXIS),
+        check_vma=False,
+    )(gains, amplitudes, plant_params, nominal_params, key, indices)
+
+
+_program_jit = jax.jit(_program, static_argnums=(0, 1, 2))
+_COMPILED: dict = {}
+
+
+def _signature(tree) -> tuple:
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    return (treedef,) + tuple((np.shape(x), jnp.result_type(x)) for x in leaves)
+
+
+def free_memory_bytes(device) -> int | None:
+    """Free memory of ``device`` (bytes): the allocator's limit minus use on accelerators, the
+    host's available memory shared by its CPU devices on CPU; None when unknown."""
+    stats = device.memory_stats() if hasattr(device, "memory_stats") else None
+    if stats and "bytes_limit" in stats:
+        return int(stats["bytes_limit"] - stats.get("bytes_in_use", 0))
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    n_cpu = max(1, sum(d.platform == "cpu" for d in jax.devices("cpu")))
+                    return int(line.split()[1]) * 1024 // n_cpu
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+class Runner:
+    """The compiled chunk program for one experiment, spec, chunk size and device set.
+
+    ``chunk`` is rounded up to a multiple of the device count (the padding is computed and
+    dropped). ``compile_s`` is the compile time (0 when the program was already compiled in this
+    process); ``bytes_per_chunk`` XLA's estimate of device memory per chunk (None if unknown).
+    """
+
+    def __init__(
+        self,
+        exp: Experiment,
+        spec: MonteCarloSpec,
+        example_args: tuple,
+        *,
+        chunk: int,
+        devices=None,
+    ):
+        self.exp = run_experiment(exp, spec)
+        self.spec = spec
+        self.mesh = mesh_for(devices)
+        self.n_devices = self.mesh.devices.size
+        self.chunk = -(-chunk // self.n_devices) * self.n_devices
+        self._sharding = NamedSharding(self.mesh, P(AXIS))
+        idx = jax.ShapeDtypeStruct((self.chunk,), jnp.int32, sharding=self._sharding)
+        cache_key = (self.exp, spec, self.mesh, self.chunk, _signature(example_args))
+        t0 = time.perf_counter()
+        if cache_key not in _COMPILED:
+            lowered = _program_jit.lower(self.exp, spec, self.mesh, *example_args, idx)
+            _COMPILED[cache_key] = lowered.compile()
+        self.compile_s = time.perf_counter() - t0
+        self._compiled = _COMPILED[cache_key]
+        self.bytes_per_chunk = _memory(self._compiled)
+
+    def __call__(self, gains, amplitudes, plant_params, nominal_params, key, indices) -> Batch:
+        """Run the samples ``indices`` (at most ``chunk`` of them); returns host NumPy."""
+        indices = np.asarray(indices, dtype=np.int64)
+        m = indices.size
+        if not 0 < m <= self.chunk:
+            raise ValueError(f"{m} indices for a chunk of {self.chunk}")
+        padded = np.concatenate([indices, np.full(self.chunk - m, indices[-1])]).astype(np.int32)
+        idx = jax.device_put(padded, self._sharding)
+        metrics, diverged = self._compiled(
+            gains, amplitudes, plant_params, nominal_params, key, idx
+        )
+        metrics, diverged = jax.device_get((metrics, diverged))
+        metrics = Metrics(*(np.asarray(x)[:m] for x in metrics))
+        return Batch(metrics, np.asarray(diverged)[:m], indices)
+
+
+def _memory(compiled) -> int | None:
+    try:
+        mem = compiled.memory_analysis()
+    except (NotImplementedError, RuntimeError, AttributeError):
+        return None
+    if mem is None:
+        return None
+    parts = ("temp_size_in_bytes", "argument_size_in_bytes", "output_size_in_bytes")
+    return int(sum(getattr(mem, a, 0) or 0 for a in parts))
+
+
+def default_chunk(n_samples: int, devices=None) -> int:
+    """Samples per chunk when none is given: ``PER_DEVICE_CHUNK`` per device, at most n_samples
+    (rounded up to the device count); ``make_runner`` shrinks it further to fit memory."""
+    devs = jax.devices() if devices is None else list(devices)
+    per = PER_DEVICE_CHUNK.get(devs[0].platform, PER_DEVICE_CHUNK["cpu"])
+    return max(1, min(n_samples, per * len(devs)))
+
+
+def make_runner(
+    exp: Experiment,
+    spec: MonteCarloSpec,
+    gains: Gains,
+    plant_params,
+    nominal_params,
+    *,
+    n_samples: int,
+    chunk: int | None = None,
+    seed: int = 0,
+    devices=None,
+) -> Runner:
+    """Compile the chunk program. chunk: samples per chunk, or None to derive it from
+    ``default_chunk`` and the free device memory (XLA's own estimate of the compiled program's
+    memory, shrunk to ``MEMORY_FRACTION`` of the free memory when above it)."""
+    if n_samples < 1:
+        raise ValueError(f"n_samples = {n_samples}; give at least 1 sample")
+    if chunk is not None and not 1 <= chunk <= n_samples:
+        raise ValueError(f"chunk = {chunk} must be between 1 and the {n_samples} samples")
+    args = (gains, Amplitudes(), plant_params, nominal_params, jax.random.key(seed))
+    args = _as_arrays(args, exp.dtype)
+    given = chunk is not None
+    runner = Runner(
+        exp, spec, args, chunk=chunk or default_chunk(n_samples, devices), devices=devices
+    )
+    if given or runner.bytes_per_chunk is None:
+        return runner
+    free = free_memory_bytes(runner.mesh.devices.flat[0])
+    budget = None if free is None else MEMORY_FRACTION * free * runner.n_devices
+    if budget is not None and runner.bytes_per_chunk > budget:
+        fit = int(runner.chunk * budget / runner.bytes_per_chunk)
+        runner = Runner(exp, spec, args, chunk=max(runner.n_devices, fit), devices=devices)
+    return runner
+
+
+def _as_arrays(tree, dtype):
+    def conv(x):
+        if isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            return x
+        return jnp.asarray(x, dtype)
+
+    return jax.tree_util.tree_map(conv, tree)
+
+
+def chunk_bounds(n_samples: int, chunk: int, start: int = 0) -> list[tuple[int, int]]:
+    """[(first, stop), ...] index ranges of the chunks covering start..start+n_samples−1."""
+    return [(a, min(a + chunk, start + n_samples)) for a in range(start, start + n_samples, chunk)]
+
+
+def iter_chunks(
+    runner: Runner,
+    gains: Gains,
+    plant_params,
+    nominal_params,
+    *,
+    n_samples: int,
+    seed: int = 0,
+    amplitudes: Amplitudes | None = None,
+    skip: Callable[[int], bool] | None = None,
+) -> Iterator[tuple[int, Batch]]:
+    """Yield (chunk number, ``Batch``) for each chunk of samples 0..n_samples−1, skipping the
+    chunks for which ``skip(number)`` is true (a resumed run)."""
+    dtype = runner.exp.dtype
+    args = _as_arrays((gains, amplitudes or Amplitudes(), plant_params, nominal_params), dtype)
+    key = jax.random.key(seed)
+    for c, (a, b) in enumerate(chunk_bounds(n_samples, runner.chunk)):
+        if skip is not None and skip(c):
+            continue
+        yield c, runner(*args, key, np.arange(a, b))
+
+
+def concatenate(batches: list[Batch]) -> Batch:
+    """One ``Batch`` from several, in the order given."""
+    metrics = Metrics(*(np.concatenate(x) for x in zip(*(b.metrics for b in batches), strict=True)))
+    return Batch(
+        metrics,
+        np.concatenate([b.diverged for b in batches]),
+        np.concatenate([b.index for b in batches]),
+    )
+
+
+def run_batch(
+    exp: Experiment,
+    gains: Gains,
+    plant_params,
+    nominal_params,
+    spec: MonteCarloSpec,
+    *,
+    n_samples: int,
+    seed: int = 0,
+    chunk: int | None = None,
+    amplitudes: Amplitudes | None = None,
+    devices=None,
+    on_chunk: Callable[[int, int, Batch], None] | None = None,
+) -> Batch:
+    """Monte-Carlo batch: samples 0..n_samples−1 of ``spec`` around the given parameters.
+
+    Sample i draws from ``fold_in(jax.random.key(seed), i)``; the result does not depend on
+    ``chunk`` (default: derived from device memory) or on the devices (default: all). gains:
+    ``Gains`` (n,) each; plant_params / nominal_params: the base true plant and nominal model;
+    amplitudes: ``Amplitudes`` multipliers (default 1). on_chunk(number, n_chunks, batch) is
+    called after each chunk. Returns a ``Batch`` of n_samples in index order.
+    """
+    runner = make_runner(
+        exp, spec, gains, plant_params, nominal_params,
+        n_samples=n_samples, chunk=chunk, seed=seed, devices=devices,
+    )  # fmt: skip
+    n_chunks = len(chunk_bounds(n_samples, runner.chunk))
+    out = []
+    for c, batch in iter_chunks(
+        runner, gains, plant_params, nominal_params,
+        n_samples=n_samples, seed=seed, amplitudes=amplitudes,
+    ):  # fmt: skip
+        out.append(batch)
+        if on_chunk is not None:
+            on_chunk(c, n_chunks, batch)
+    return concatenate(out)
