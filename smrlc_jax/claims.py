@@ -186,7 +186,7 @@ def claim_2(err: np.ndarray, dt: float, T: float) -> dict:
     return _record("2", crit, measured, checks, f"max |e_Z| {_mm(err[p, k]):.2f} mm in period {p + 1} at t = {t:.2f} s")
 
 
-def claim_3(rms_s_R: np.ndarray, smc_rms_s_R: Mapping[str, np.ndarray] | None = None) -> dict:
+def claim_3(rms_s_R: np.ndarray, smc_rms_s_R: Mapping[str, np.ndarray] | None = None, *, n_learn: int = 5) -> dict:
     """The sliding variable shrinks with learning (Fig. 9): rms s_R, last period vs the first.
 
     rms_s_R: (P,) per-period RMS of SMRLC's R-axis sliding variable (m/s); smc_rms_s_R: the
@@ -194,8 +194,8 @@ def claim_3(rms_s_R: np.ndarray, smc_rms_s_R: Mapping[str, np.ndarray] | None = 
     """
     crit = f"SMRLC: rms s_R in the last period ≤ {SHRINK_RATIO_MAX} × rms s_R in period 1"
     s = np.asarray(rms_s_R, dtype=np.float64)
-    if s.shape[0] < 2:
-        return _too_few("3", crit, 2, s.shape[0])
+    if s.shape[0] < n_learn:
+        return _too_few("3", crit, n_learn, s.shape[0])
     ratio = float(s[-1] / s[0])
     measured = {"smrlc_rms_s_R": s.tolist(), "ratio_last_to_first": ratio}
     for k, v in (smc_rms_s_R or {}).items():
@@ -316,17 +316,24 @@ def claim_9(
     ee_sign: Mapping[str, float],
     ee_boundary: Mapping[str, float],
     joint_names: tuple[str, ...],
+    *,
+    periods: int | None = None,
+    n_learn: int = 5,
 ) -> dict:
     """The boundary layer reduces chattering at similar tracking (Eq. 36 vs Eq. 20).
 
     chatter_*: {trajectory: (n,) ``chattering`` of the last period}; ee_*: {trajectory: max
-    end-effector error of the last period (m)}.
+    end-effector error of the last period (m)}; periods: how many were run. Chattering
+    happens once s stays near the sliding surface, i.e. after learning: fewer than n_learn
+    periods are not evaluable.
     """
     crit = (
         f"on each path and every axis, chattering (RMS of Δu per sample, last period) with the "
         f"boundary layer ≤ {CHATTER_RATIO_MAX} × with sgn, and its last-period max ee error ≤ "
         f"{SIMILAR_TRACKING_MAX} × sgn's"
     )
+    if periods is not None and periods < n_learn:
+        return _too_few("9", crit, n_learn, periods)
     checks, measured, parts = {}, {"chattering_measure": "RMS of u(k) − u(k−1) over the last period"}, []
     for name in chatter_sign:
         r = np.asarray(chatter_boundary[name], dtype=np.float64) / np.asarray(chatter_sign[name], dtype=np.float64)
@@ -368,7 +375,7 @@ def evaluate(runs: Mapping[str, Mapping[str, RunData]], paper: Mapping) -> list[
     records = [
         (claim_1(z["circle"]["smrlc"], smc, n_learn=n_learn), (c,)),
         (claim_2(np.abs(c["smrlc"].e[..., iz]), c["smrlc"].dt, c["smrlc"].T), (c,)),
-        (claim_3(c["smrlc"].rms_s[:, iR], {k: c[k].rms_s[:, iR] for k in smc}), (c,)),
+        (claim_3(c["smrlc"].rms_s[:, iR], {k: c[k].rms_s[:, iR] for k in smc}, n_learn=n_learn), (c,)),
         (claim_4({p: z[p]["smrlc"] for p in paths}, n_learn=n_learn), (c, sq)),
         (claim_5(z["square"]["smrlc"], float(res["square_error_band_mm"]), n_learn=n_learn), (sq,)),
         (
@@ -405,6 +412,8 @@ def evaluate(runs: Mapping[str, Mapping[str, RunData]], paper: Mapping) -> list[
                 last(ee, "smrlc"),
                 last(ee, "smrlc_boundary"),
                 c["smrlc"].joint_names,
+                periods=c["smrlc"].u.shape[0],
+                n_learn=n_learn,
             ),
             (c, sq),
         )

@@ -44,17 +44,25 @@ class Plant:
     default_params: Callable[[], Params]
     forward_kinematics: Callable | None = None
     inverse_kinematics: Callable | None = None
+    bias_fn: Callable | None = None
+    acceleration_fn: Callable | None = None
 
     @property
     def n_dof(self) -> int:
         return len(self.joint_names)
 
     def bias(self, p, q, qd):
-        """C(q, q̇) q̇ + G(q), shape (n,)."""
+        """C(q, q̇) q̇ + G(q), shape (n,) (``bias_fn(p, q, q̇)`` when the plant gives one)."""
+        if self.bias_fn is not None:
+            return self.bias_fn(p, q, qd)
         return matvec(self.coriolis(p, q, qd), qd) + self.gravity(p, q)
 
     def acceleration(self, p, q, qd, u):
-        """q̈ = M(q)⁻¹ (u − C q̇ − G − f(q̇)), shape (n,); u includes any external torque."""
+        """q̈ = M(q)⁻¹ (u − C q̇ − G − f(q̇)), shape (n,); u includes any external torque.
+
+        ``acceleration_fn(p, q, q̇, u)`` replaces this when the plant gives one (e.g. MJX)."""
+        if self.acceleration_fn is not None:
+            return self.acceleration_fn(p, q, qd, u)
         rhs = u - self.bias(p, q, qd) - self.friction(p, qd)
         return solve_spd(self.mass_matrix(p, q), rhs)
 
