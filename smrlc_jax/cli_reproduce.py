@@ -274,8 +274,10 @@ def make_figures(fig_dir: Path, runs: dict, full: dict, paper: dict) -> list[Pat
         ax = _PLANE_AXES[f["plane"]]
         labels = tuple(f"{'XYZ'[i]} (m)" for i in ax)
         P = f["p"].shape[0]
+        d = f["p_d"][:, ax]
+        magnify = _magnification(d, f["p"][0][:, ax])  # the same for both, so they compare
         for fig_no, period in ((first, 1), (fifth, min(5, P))):
-            d, m = f["p_d"][:, ax], f["p"][period - 1][:, ax]
+            m = f["p"][period - 1][:, ax]
             note = "" if (fig_no == first or period == 5) else f" (only {P} periods run: period {period})"
             files.append(
                 plots.path_tracking(
@@ -284,7 +286,7 @@ def make_figures(fig_dir: Path, runs: dict, full: dict, paper: dict) -> list[Pat
                     fig_dir / f"fig{fig_no}_{name}_{f['plane']}_period{period}.png",
                     axis_labels=labels,
                     title=f"Fig. {fig_no}: {cap[fig_no]}{note}; SMRLC, period {period}",
-                    magnify=_magnification(d, m),
+                    magnify=magnify,
                 )
             )
     files.append(
@@ -310,6 +312,7 @@ def make_figures(fig_dir: Path, runs: dict, full: dict, paper: dict) -> list[Pat
             ylabel="u_R (N)",
             title="Circle, last period: R-axis force with and without the boundary layer (claim 9)",
             xlabel="t within the period (s)",
+            sharey=True,
         )
     )
     return files

@@ -45,6 +45,12 @@ PER_DEVICE_CHUNK = {"cpu": 256, "gpu": 16384, "tpu": 16384}
 """Default samples per device and chunk: where throughput stops growing (benchmarks/RESULTS.md)
 on CPU; on accelerators a start that the memory check below shrinks when it must."""
 
+LANES = 16
+"""Per-device batches are padded to a multiple of this. On the CPU, XLA vectorises the batch
+axis (16 float32 lanes with AVX-512), and a batch of 8 rounded differently from one of 16 in the
+last bit (which the sign in the reaching law can amplify); with every per-device batch a multiple
+of 16, a sample's result is the same bits whatever the chunk size or device count (tested)."""
+
 MEMORY_FRACTION = 0.5
 """Share of the free memory of a device that one chunk may use."""
 
@@ -123,8 +129,8 @@ def free_memory_bytes(device) -> int | None:
 class Runner:
     """The compiled chunk program for one experiment, spec, chunk size and device set.
 
-    ``chunk`` is rounded up to a multiple of the device count (the padding is computed and
-    dropped). ``compile_s`` is the compile time (0 when the program was already compiled in this
+    ``chunk`` is rounded up to a multiple of ``LANES`` × the device count (the padding samples
+    are computed and dropped). ``compile_s`` is the compile time (0 when the program was already compiled in this
     process); ``bytes_per_chunk`` XLA's estimate of device memory per chunk (None if unknown).
     """
 
@@ -141,7 +147,8 @@ class Runner:
         self.spec = spec
         self.mesh = mesh_for(devices)
         self.n_devices = self.mesh.devices.size
-        self.chunk = -(-chunk // self.n_devices) * self.n_devices
+        unit = LANES * self.n_devices
+        self.chunk = -(-chunk // unit) * unit
         self._sharding = NamedSharding(self.mesh, P(AXIS))
         idx = jax.ShapeDtypeStruct((self.chunk,), jnp.int32, sharding=self._sharding)
         cache_key = (self.exp, spec, self.mesh, self.chunk, _signature(example_args))
@@ -218,8 +225,9 @@ def make_runner(
     free = free_memory_bytes(runner.mesh.devices.flat[0])
     budget = None if free is None else MEMORY_FRACTION * free * runner.n_devices
     if budget is not None and runner.bytes_per_chunk > budget:
-        fit = int(runner.chunk * budget / runner.bytes_per_chunk)
-        runner = Runner(exp, spec, args, chunk=max(runner.n_devices, fit), devices=devices)
+        unit = LANES * runner.n_devices
+        fit = int(runner.chunk * budget / runner.bytes_per_chunk) // unit * unit
+        runner = Runner(exp, spec, args, chunk=max(unit, fit), devices=devices)
     return runner
 
 

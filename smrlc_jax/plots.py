@@ -44,11 +44,13 @@ def time_series(
     title: str | None = None,
     xlabel: str = "t (s)",
     period: float | None = None,
+    sharey: bool = False,
 ) -> Path:
     """Stacked panels of signals over time (Figs. 8, 9, 12 and torque comparisons).
 
     t: (K,) times (s); panels: [(panel title, {legend label: (K,) values})], one axis each,
-    sharing the time axis; period: draw a faint line at every multiple of it (period ends).
+    sharing the time axis (and the value axis with ``sharey``); period: draw a faint line at
+    every multiple of it (period ends).
     """
     t = np.asarray(t)
     fig, axes = _figure(len(panels))
@@ -65,6 +67,8 @@ def time_series(
     axes[-1, 0].set_xlabel(xlabel)
     for ax in axes[:-1, 0]:
         ax.sharex(axes[-1, 0])
+        if sharey:
+            ax.sharey(axes[-1, 0])
     if title:
         fig.suptitle(title, fontsize=10)
     return _save(fig, path)
