@@ -29,7 +29,7 @@ from smrlc_jax.control.learning import (
 from smrlc_jax.control.sliding import REACHING
 from smrlc_jax.disturbance import NO_DISTURBANCE, Disturbance
 from smrlc_jax.gains import Gains
-from smrlc_jax.plants.base import Plant
+from smrlc_jax.plants.base import Plant, unrolled_sum
 from smrlc_jax.plants.integrate import INTEGRATORS
 from smrlc_jax.plants.integrate import step as plant_step
 
@@ -274,7 +274,11 @@ def simulate(
         S_acc, w_hat = c.S_acc + s * dt, c.w_hat
         if learn_now:
             window = window - gains.K_L * u_loc[r][:, None] * S_acc[None, :]
-            w_hat = jnp.sum(w_loc[r][:, None] * window, axis=0)
+            w_hat = (
+                unrolled_sum(w_loc[r][:, None] * window)
+                if B <= 64
+                else jnp.sum(w_loc[r][:, None] * window, axis=0)
+            )
             S_acc = jnp.zeros_like(S_acc)
         if ctrl == "pd":
             u_cmd = feedback.pd(gains, e, e_dot)

@@ -16,6 +16,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 Params = Any
 
@@ -46,6 +47,7 @@ class Plant:
     inverse_kinematics: Callable | None = None
     bias_fn: Callable | None = None
     acceleration_fn: Callable | None = None
+    mass_diagonal: Callable | None = None
 
     @property
     def n_dof(self) -> int:
@@ -64,12 +66,54 @@ class Plant:
         if self.acceleration_fn is not None:
             return self.acceleration_fn(p, q, qd, u)
         rhs = u - self.bias(p, q, qd) - self.friction(p, qd)
+        if self.mass_diagonal is not None:  # M(q) is diagonal: q̈ = rhs / diag M, elementwise
+            return rhs / self.mass_diagonal(p, q)
         return solve_spd(self.mass_matrix(p, q), rhs)
 
 
+def vec(xs):
+    """Stack n scalars (or equal-shape arrays) into a vector along a new last axis, as a sum of
+    scaled unit vectors; entries given as the Python number 0 are skipped.
+
+    Same value as ``jnp.stack(xs, -1)``, but elementwise: XLA fuses it into its consumers,
+    whereas a concatenate ends a GPU fusion (one more kernel per substep).
+    """
+    n = len(xs)
+    ref = next(x for x in xs if not isinstance(x, int | float))
+    dtype = jnp.result_type(ref)
+    out = None
+    for i, x in enumerate(xs):
+        if isinstance(x, int | float) and x == 0:
+            continue
+        term = jnp.asarray(x, dtype)[..., None] * jnp.asarray(np.eye(n)[i], dtype)
+        out = term if out is None else out + term
+    return out if out is not None else jnp.zeros(jnp.shape(ref) + (n,), dtype)
+
+
+def mat(rows):
+    """An (n, m) matrix from nested lists of scalars, like ``jnp.array(rows)``, via ``vec``."""
+    return jnp.moveaxis(vec([vec(r) for r in rows]), -1, -2)
+
+
 def matvec(A, x):
-    """A x for a small (n, n) A as a fused multiply-and-sum (a dot call costs more at n ≤ 8)."""
-    return jnp.sum(A * x[..., None, :], axis=-1)
+    """A x for a small (n, n) A as an unrolled sum of columns.
+
+    Elementwise only: a dot call costs more than the product at n ≤ 8, and a reduction ends an
+    XLA fusion (on a GPU each ended fusion is another kernel launch per step).
+    """
+    out = A[..., :, 0] * x[..., 0]
+    for j in range(1, A.shape[-1]):
+        out = out + A[..., :, j] * x[..., j]
+    return out
+
+
+def unrolled_sum(x, axis=0):
+    """Σ over a small static axis as a chain of adds (fusible, unlike a reduction)."""
+    x = jnp.moveaxis(x, axis, 0)
+    out = x[0]
+    for i in range(1, x.shape[0]):
+        out = out + x[i]
+    return out
 
 
 def solve_spd(A, b):
@@ -91,7 +135,7 @@ def solve_spd(A, b):
     x = [None] * n
     for i in reversed(range(n)):
         x[i] = (y[i] - sum(L[k][i] * x[k] for k in range(i + 1, n))) / L[i][i]
-    return jnp.stack(x)
+    return vec(x)
 
 
 def christoffel_coriolis(mass_matrix: Callable) -> Callable:

@@ -12,7 +12,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from smrlc_jax.plants.base import Plant, lagrangian_plant, viscous_coulomb
+from smrlc_jax.plants.base import Plant, lagrangian_plant, mat, vec, viscous_coulomb
 
 
 class Planar2Params(NamedTuple):
@@ -51,14 +51,14 @@ def mass_matrix(p: Planar2Params, q):
     m11 = p.m1 * lc1**2 + I1 + p.m2 * (p.l1**2 + lc2**2 + 2 * p.l1 * lc2 * c2) + I2
     m12 = p.m2 * (lc2**2 + p.l1 * lc2 * c2) + I2
     m22 = p.m2 * lc2**2 + I2 + 0.0 * c2
-    return jnp.array([[m11, m12], [m12, m22]])
+    return mat([[m11, m12], [m12, m22]])
 
 
 def coriolis(p: Planar2Params, q, qd):
     """Christoffel C(q, q̇): h = −m2 l1 lc2 sin q2; C = [[h q̇2, h(q̇1+q̇2)], [−h q̇1, 0]]."""
     _, lc2, _, _ = _inertias(p)
     h = -p.m2 * p.l1 * lc2 * jnp.sin(q[1])
-    return jnp.array([[h * qd[1], h * (qd[0] + qd[1])], [-h * qd[0], 0.0 * h]])
+    return mat([[h * qd[1], h * (qd[0] + qd[1])], [-h * qd[0], 0]])
 
 
 def potential(p: Planar2Params, q):
@@ -73,7 +73,7 @@ def gravity(p: Planar2Params, q):
     """G = ∇U (N·m), shape (2,)."""
     lc1, lc2, _, _ = _inertias(p)
     c1, c12 = jnp.cos(q[0]), jnp.cos(q[0] + q[1])
-    return p.g * jnp.stack([(p.m1 * lc1 + p.m2 * p.l1) * c1 + p.m2 * lc2 * c12, p.m2 * lc2 * c12])
+    return p.g * vec([(p.m1 * lc1 + p.m2 * p.l1) * c1 + p.m2 * lc2 * c12, p.m2 * lc2 * c12])
 
 
 def friction(p: Planar2Params, qd):
@@ -85,7 +85,7 @@ _L1 = _L2 = 0.4  # kinematics use the nominal link lengths (geometry is known ex
 
 def forward_kinematics(q):
     """End-effector (x, y) in m."""
-    return jnp.stack(
+    return vec(
         [
             _L1 * jnp.cos(q[0]) + _L2 * jnp.cos(q[0] + q[1]),
             _L1 * jnp.sin(q[0]) + _L2 * jnp.sin(q[0] + q[1]),

@@ -14,7 +14,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from smrlc_jax.plants.base import Plant, lagrangian_plant, viscous_coulomb
+from smrlc_jax.plants.base import Plant, lagrangian_plant, mat, vec, viscous_coulomb
 
 
 class RTZParams(NamedTuple):
@@ -46,13 +46,16 @@ def default_params() -> RTZParams:
     )
 
 
-def mass_matrix(p: RTZParams, q):
-    """M(q) = diag(I1 + I2 + (M3+M4)R², M3+M4, M4 + m_z) (kg m², kg, kg); shape (3, 3)."""
+def mass_diagonal(p: RTZParams, q):
+    """diag M(q) = (I1 + I2 + (M3+M4)R², M3+M4, M4 + m_z) (kg m², kg, kg); shape (3,)."""
     m34 = p.M3 + p.M4
     R = q[1]
-    return jnp.diag(
-        jnp.stack([p.I1 + p.I2 + m34 * R**2, m34 + 0.0 * R, p.M4 + p.m_z_extra + 0.0 * R])
-    )
+    return vec([p.I1 + p.I2 + m34 * R**2, m34 + 0.0 * R, p.M4 + p.m_z_extra + 0.0 * R])
+
+
+def mass_matrix(p: RTZParams, q):
+    """M(q) = diag(mass_diagonal(p, q)); shape (3, 3)."""
+    return jnp.diag(mass_diagonal(p, q))
 
 
 def coriolis(p: RTZParams, q, qd):
@@ -61,19 +64,12 @@ def coriolis(p: RTZParams, q, qd):
     R = q[1]
     th_d, R_d = qd[0], qd[1]
     z = 0.0 * R
-    return jnp.array(
-        [
-            [m34 * R * R_d, m34 * R * th_d, z],
-            [-m34 * R * th_d, z, z],
-            [z, z, z],
-        ]
-    )
+    return mat([[m34 * R * R_d, m34 * R * th_d, 0], [-m34 * R * th_d, 0, 0], [z, 0, 0]])
 
 
 def gravity(p: RTZParams, q):
     """G = [0, 0, M4 g] (N·m, N, N)."""
-    z = 0.0 * q[0]
-    return jnp.stack([z, z, p.M4 * p.g + z])
+    return vec([0, 0, p.M4 * p.g + 0.0 * q[0]])
 
 
 def potential(p: RTZParams, q):
@@ -87,7 +83,7 @@ def friction(p: RTZParams, qd):
 
 def forward_kinematics(q):
     """End-effector position (x, y, z) = (R cos θ, R sin θ, Z) in m."""
-    return jnp.stack([q[1] * jnp.cos(q[0]), q[1] * jnp.sin(q[0]), q[2]])
+    return vec([q[1] * jnp.cos(q[0]), q[1] * jnp.sin(q[0]), q[2]])
 
 
 def inverse_kinematics(x):
@@ -105,7 +101,7 @@ _COMMON = dict(
     inverse_kinematics=inverse_kinematics,
 )
 
-RTZ = Plant(name="rtz", coriolis=coriolis, gravity=gravity, **_COMMON)
+RTZ = Plant(name="rtz", coriolis=coriolis, gravity=gravity, mass_diagonal=mass_diagonal, **_COMMON)
 """The R-θ-Z robot in closed form."""
 
 RTZ_LAGRANGIAN = lagrangian_plant(name="rtz_lagrangian", potential=potential, **_COMMON)

@@ -1,0 +1,495 @@
+"""Any MJCF robot through MuJoCo MJX, behind the same ``Plant`` interface as the analytic plants.
+
+    M(q) q̈ + C(q, q̇) q̇ + G(q) + f(q̇) = gear ⊙ u        (Eq. 1)
+
+``make_mjx_plant(path_or_xml)`` compiles the model once with MuJoCo's C compiler and returns a
+``Plant`` whose functions run MJX stages on it: M(q) from ``fwd_position`` and ``full_m``, the bias
+C q̇ + G from ``fwd_velocity`` (recursive Newton-Euler), q̈ from ``mjx.forward``. Integration is the
+project's own zero-order hold (``plants/integrate.py``): the model's timestep and integrator are
+not used, so ``simulate``, ``run_batch`` and the tuning code need no special case.
+
+What a user may sweep or differentiate lives in ``MJXParams`` (a traced pytree; its defaults are
+read from the model), written into the MJX model on every call rather than baked into it: link
+masses and inertias, joint armature, viscous damping, Coulomb friction, actuator gear, gravity.
+
+Friction (matching the analytic plants): f(q̇) = b ⊙ q̇ + F_c ⊙ tanh(q̇/v_s). The viscous part is
+MuJoCo's joint ``damping`` (a passive force). MuJoCo's ``frictionloss`` is a constraint with a
+hard, set-valued force, not a tanh, so models must set it to 0; F_c and v_s come from the custom
+numerics ``smrlc_coulomb`` (one per joint) and ``smrlc_v_s``, and the plant adds −F_c ⊙ tanh(q̇/v_s)
+as an applied generalized force (``qfrc_applied``).
+
+Input u (n,), in joint order: the control of the one actuator that drives each joint (a plain
+``<motor>``); the joint force is gear ⊙ gain ⊙ u. Our models use gear = gain = 1, so u is the
+joint torque (N·m) or force (N) like the analytic plants; a gear other than 1 in the true plant
+is an actuator-gain error the controller does not know (a disturbance in u is scaled with it).
+
+Checked when the model is built (``MJCFError``, naming the element and the fix): every joint is a
+hinge (rad) or slide (m), driven by exactly one joint motor; no tendons, springs, gravity
+compensation or fluid forces (they are outside Eq. 1); and, unless ``allow_constraints``, no
+contacts, joint limits, equality constraints or friction loss. Those are forces of MuJoCo's
+constraint solver: not smooth, so gradients through them are unreliable, and outside Eq. 1 (M, the
+bias and the friction would not give q̈). Our models disable contacts (``<flag contact=
+"disable"/>``, every geom ``contype = conaffinity = 0``); the robots here need none.
+
+Kinematics: MJCF has no inverse kinematics. ``kinematics="rtz"`` (or the custom text
+``smrlc_kinematics``) borrows forward and inverse kinematics from an analytic plant, after checking
+its forward kinematics against the model's ``end_effector`` site at random joint positions; without
+it the forward kinematics is that site through MJX and paths must be joint-space (``JointCosine``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import hashlib
+import io
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from smrlc_jax.plants import planar2, rtz
+from smrlc_jax.plants.base import Plant, christoffel_coriolis, viscous_coulomb
+
+# mujoco.mjx prints a line on import when the optional Warp backend is absent; we use only the
+# JAX implementation, so that line is noise on a CLI's stdout.
+with contextlib.redirect_stdout(io.StringIO()):
+    from mujoco import mjx
+
+KINEMATICS = {"rtz": rtz.RTZ, "planar2": planar2.PLANAR2}
+"""Analytic plants whose forward and inverse kinematics an MJX plant may borrow, by name."""
+
+CONFIG_KEYS = ("model", "kinematics", "allow_constraints")
+"""Keys of a config's [experiment] table that ``plant_from_config`` reads (with plant = 'mjx')."""
+
+COULOMB_NUMERIC = "smrlc_coulomb"
+VS_NUMERIC = "smrlc_v_s"
+KINEMATICS_TEXT = "smrlc_kinematics"
+DEFAULT_V_S = 0.01
+_FK_CHECK_TOL = 1e-9  # m: the analytic and MJCF end effectors must agree to this (float64)
+
+
+class MJCFError(ValueError):
+    """A model file that cannot be used: missing, malformed, or outside what the plant supports."""
+
+
+class MJXParams(NamedTuple):
+    """Traced parameters of an MJX plant (SI), defaults read from the model.
+
+    body_mass (B,) kg and body_inertia (B, 3) kg m² (principal, about the centre of mass) of the
+    model's bodies except the world, in ``describe(plant).body_names`` order; per joint (n,):
+    armature (kg m² or kg, reflected rotor inertia), b (viscous, N·m·s/rad or N·s/m), Fc (Coulomb,
+    N·m or N), gear (joint force per unit of u); v_s () tanh speed (rad/s or m/s); g () gravity
+    magnitude (m/s², along the model's gravity direction).
+    """
+
+    body_mass: jnp.ndarray
+    body_inertia: jnp.ndarray
+    armature: jnp.ndarray
+    b: jnp.ndarray
+    Fc: jnp.ndarray
+    v_s: jnp.ndarray
+    gear: jnp.ndarray
+    g: jnp.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class MJXModel:
+    """What a plant was built from: the compiled C model and the maps read from it.
+
+    actuator_of_joint (n,): the actuator that drives each joint; joint_of_actuator (n,) its
+    inverse (u[joint_of_actuator] is MuJoCo's ctrl); site: the end-effector site id or −1.
+    """
+
+    mj_model: mujoco.MjModel
+    source: str
+    sha256: str
+    joint_names: tuple[str, ...]
+    joint_units: tuple[str, ...]
+    body_names: tuple[str, ...]
+    actuator_of_joint: np.ndarray
+    joint_of_actuator: np.ndarray
+    gravity_direction: np.ndarray
+    site: int
+    kinematics: str | None
+    has_constraints: bool
+
+
+_DESCRIPTIONS: dict[Plant, MJXModel] = {}
+
+
+def describe(plant: Plant) -> MJXModel:
+    """The ``MJXModel`` behind a plant built by ``make_mjx_plant``."""
+    try:
+        return _DESCRIPTIONS[plant]
+    except KeyError:
+        raise ValueError(f"plant {plant.name!r} was not built by make_mjx_plant") from None
+
+
+def make_mjx_plant(
+    model: str | os.PathLike,
+    *,
+    kinematics: str | None = None,
+    end_effector: str = "end_effector",
+    allow_constraints: bool = False,
+    name: str | None = None,
+) -> Plant:
+    """A ``Plant`` from an MJCF file path or an MJCF string (one that starts with '<').
+
+    kinematics: name in ``KINEMATICS`` whose FK/IK to use (default: the model's custom text
+    ``smrlc_kinematics``, else none); end_effector: site for the forward kinematics;
+    allow_constraints: accept contacts, limits, equality and friction loss (simulation only: M,
+    the bias and the friction then do not account for all of q̈, and gradients are unreliable).
+    Raises ``MJCFError`` naming the problem. The same model and options give the same plant object
+    (so experiments on it compare equal and share their compilation).
+    """
+    text, where = _read(model)
+    return _build(text, where, kinematics, end_effector, allow_constraints, name)
+
+
+def plant_from_config(table: Mapping, *, base_dir: str | os.PathLike) -> Plant:
+    """The plant of a config's [experiment] table with plant = 'mjx'.
+
+    Reads ``model`` (path, relative to ``base_dir``, normally the config file's folder), and the
+    optional ``kinematics`` (string) and ``allow_constraints`` (bool). Raises ``MJCFError``
+    with the key in the message.
+    """
+    if "model" not in table:
+        raise MJCFError(
+            "[experiment].model is missing: plant = 'mjx' needs the MJCF file, e.g. "
+            "model = '../models/rtz.xml' (relative to the config file)"
+        )
+    path = table["model"]
+    if not isinstance(path, str) or not path.strip():
+        raise MJCFError(f"[experiment].model = {path!r} must be a path to an MJCF file")
+    kin = table.get("kinematics")
+    if kin is not None and kin not in KINEMATICS:
+        raise MJCFError(f"[experiment].kinematics = {kin!r}; allowed: {sorted(KINEMATICS)}")
+    allow = table.get("allow_constraints", False)
+    if not isinstance(allow, bool):
+        raise MJCFError(f"[experiment].allow_constraints = {allow!r} must be true or false")
+    p = Path(path)
+    if not p.is_absolute():
+        p = Path(base_dir) / p
+    try:
+        return make_mjx_plant(p.resolve(), kinematics=kin, allow_constraints=allow)
+    except MJCFError as err:
+        raise MJCFError(f"[experiment].model: {err}") from None
+
+
+def _read(model) -> tuple[str, str | None]:
+    """(MJCF text, file path or None for a string)."""
+    if isinstance(model, str) and model.lstrip().startswith("<"):
+        return model, None
+    p = Path(model)
+    if not p.is_file():
+        raise MJCFError(f"MJCF file {str(p)!r} does not exist")
+    try:
+        return p.read_text(), str(p.resolve())
+    except (OSError, UnicodeDecodeError) as err:
+        raise MJCFError(f"MJCF file {str(p)!r} cannot be read: {err}") from None
+
+
+@functools.lru_cache(maxsize=32)
+def _build(text, where, kinematics, end_effector, allow_constraints, name) -> Plant:
+    label = where or "MJCF string"
+    try:
+        if where is None:
+            m = mujoco.MjModel.from_xml_string(text)
+        else:
+            m = mujoco.MjModel.from_xml_path(where)
+    except ValueError as err:
+        msg = " ".join(str(err).split())
+        raise MJCFError(f"{label} is not a valid MuJoCo model: {msg}") from None
+    info = _inspect(m, label, where, text, kinematics, end_effector, allow_constraints)
+    plant = _plant(m, info, name or f"mjx:{_name(m, mujoco.mjtObj.mjOBJ_MODEL, 0) or 'model'}")
+    _DESCRIPTIONS[plant] = info
+    return plant
+
+
+def _name(m, obj, i) -> str:
+    return mujoco.mj_id2name(m, obj, i) or ""
+
+
+def _inspect(m, label, where, text, kinematics, end_effector, allow_constraints) -> MJXModel:
+    """Read joint order, actuator map and units from the model; reject what Eq. 1 cannot hold."""
+    J = mujoco.mjtJoint
+    obj = mujoco.mjtObj
+
+    def fail(msg):
+        raise MJCFError(f"{label}: {msg}")
+
+    jnames = [_name(m, obj.mjOBJ_JOINT, j) or f"joint{j}" for j in range(m.njnt)]
+    if m.njnt == 0:
+        fail("the model has no joints")
+    units = []
+    for j in range(m.njnt):
+        t = m.jnt_type[j]
+        if t == J.mjJNT_FREE or t == J.mjJNT_BALL:
+            kind = "free" if t == J.mjJNT_FREE else "ball"
+            fail(
+                f"joint {jnames[j]!r} is a {kind} joint; the plant needs one coordinate per joint "
+                "(hinge or slide): a floating or ball-jointed robot cannot be driven joint by joint"
+            )
+        units.append("rad" if t == J.mjJNT_HINGE else "m")
+    # One coordinate per joint in MuJoCo's order: q[j] is qpos[j] and q̇[j] is qvel[j].
+    assert m.nq == m.nv == m.njnt and list(m.jnt_qposadr) == list(range(m.njnt))
+
+    act_of_joint = -np.ones(m.njnt, dtype=int)
+    for a in range(m.nu):
+        aname = _name(m, obj.mjOBJ_ACTUATOR, a) or f"actuator{a}"
+        if m.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT:
+            fail(f"actuator {aname!r} does not act on a joint (only joint motors are supported)")
+        plain = (
+            m.actuator_dyntype[a] == mujoco.mjtDyn.mjDYN_NONE
+            and m.actuator_gaintype[a] == mujoco.mjtGain.mjGAIN_FIXED
+            and m.actuator_biastype[a] == mujoco.mjtBias.mjBIAS_NONE
+        )
+        if not plain:
+            fail(
+                f"actuator {aname!r} is not a plain motor (it has dynamics, a bias or a "
+                "non-fixed gain, e.g. a position servo): the controller commands forces; use <motor>"
+            )
+        j = int(m.actuator_trnid[a, 0])
+        if act_of_joint[j] >= 0:
+            other = _name(m, obj.mjOBJ_ACTUATOR, act_of_joint[j]) or f"actuator{act_of_joint[j]}"
+            fail(f"joint {jnames[j]!r} is driven by two actuators, {other!r} and {aname!r}")
+        act_of_joint[j] = a
+    for j in range(m.njnt):
+        if act_of_joint[j] < 0:
+            fail(
+                f"joint {jnames[j]!r} is not driven by any actuator: every joint is controlled, "
+                f'so add <motor joint="{jnames[j]}"/> to <actuator>'
+            )
+    joint_of_act = np.argsort(act_of_joint)
+
+    def nonzero(arr, what, fix):
+        for j in np.flatnonzero(np.any(np.reshape(arr, (m.njnt, -1)) != 0, axis=1)):
+            fail(f"joint {jnames[j]!r} has {what}: {fix}")
+
+    nonzero(m.jnt_stiffness, "a spring (stiffness ≠ 0)", "springs are not part of Eq. 1; remove it")
+    if hasattr(m, "dof_dampingpoly"):
+        nonzero(m.dof_dampingpoly, "polynomial damping", "use linear damping only")
+    if m.ntendon:
+        fail("the model has tendons; only joint-space robots are supported")
+    for b in np.flatnonzero(m.body_gravcomp):
+        fail(f"body {_name(m, obj.mjOBJ_BODY, b)!r} has gravity compensation (gravcomp ≠ 0)")
+    if m.opt.density or m.opt.viscosity or np.any(m.opt.wind):
+        fail("fluid forces (density, viscosity or wind ≠ 0) are not part of Eq. 1")
+
+    contacts_on = not (m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT)
+    colliding = [g for g in range(m.ngeom) if m.geom_contype[g] or m.geom_conaffinity[g]]
+    problems = []
+    if contacts_on and (colliding or m.npair):
+        gname = _name(m, obj.mjOBJ_GEOM, colliding[0]) if colliding else "(a contact pair)"
+        problems.append(
+            f"contacts are enabled (geom {gname or colliding[0]!r} can collide): add "
+            '<flag contact="disable"/> to <option> or set contype="0" conaffinity="0"'
+        )
+    for j in np.flatnonzero(m.jnt_limited):
+        problems.append(f'joint {jnames[j]!r} has limits: set limited="false"')
+    for j in np.flatnonzero(m.dof_frictionloss):
+        problems.append(
+            f"joint {jnames[j]!r} has frictionloss = {m.dof_frictionloss[j]:g} (a constraint): "
+            f'set frictionloss="0" and give the Coulomb level in <numeric name="{COULOMB_NUMERIC}"/>'
+        )
+    if m.neq:
+        problems.append("the model has equality constraints: remove them")
+    if problems and not allow_constraints:
+        fail(
+            problems[0] + ". MJX's constraint forces are not smooth, so gradients through them "
+            "are unreliable, and they are outside Eq. 1 (pass allow_constraints=True, or "
+            "[experiment].allow_constraints = true, to simulate them without gradients)"
+        )
+
+    numerics = {
+        _name(m, obj.mjOBJ_NUMERIC, i): m.numeric_data[
+            m.numeric_adr[i] : m.numeric_adr[i] + m.numeric_size[i]
+        ]
+        for i in range(m.nnumeric)
+    }
+    if COULOMB_NUMERIC in numerics and numerics[COULOMB_NUMERIC].shape != (m.njnt,):
+        fail(
+            f'<numeric name="{COULOMB_NUMERIC}"> has {numerics[COULOMB_NUMERIC].size} values; '
+            f"give one per joint ({m.njnt}: {jnames})"
+        )
+    if VS_NUMERIC in numerics and (numerics[VS_NUMERIC].shape != (1,) or numerics[VS_NUMERIC][0] <= 0):
+        fail(f'<numeric name="{VS_NUMERIC}"> must be one speed > 0 (rad/s or m/s)')
+
+    if kinematics is None:
+        tid = mujoco.mj_name2id(m, obj.mjOBJ_TEXT, KINEMATICS_TEXT)
+        if tid >= 0:
+            kinematics = _text(m, tid)
+    if kinematics is not None and kinematics not in KINEMATICS:
+        fail(f"kinematics {kinematics!r} is unknown; allowed: {sorted(KINEMATICS)}")
+    site = mujoco.mj_name2id(m, obj.mjOBJ_SITE, end_effector)
+    if kinematics is not None:
+        _check_kinematics(m, KINEMATICS[kinematics], site, end_effector, tuple(units), fail)
+
+    g = np.asarray(m.opt.gravity, dtype=np.float64)
+    gnorm = float(np.linalg.norm(g))
+    return MJXModel(
+        mj_model=m,
+        source=where or "<string>",
+        sha256=hashlib.sha256(text.encode()).hexdigest(),
+        joint_names=tuple(jnames),
+        joint_units=tuple(units),
+        body_names=tuple(_name(m, obj.mjOBJ_BODY, b) or f"body{b}" for b in range(1, m.nbody)),
+        actuator_of_joint=act_of_joint,
+        joint_of_actuator=joint_of_act,
+        gravity_direction=g / gnorm if gnorm > 0 else np.array([0.0, 0.0, -1.0]),
+        site=site,
+        kinematics=kinematics,
+        has_constraints=bool(problems),
+    )
+
+
+def _text(m, tid) -> str:
+    start = m.text_adr[tid]
+    raw = bytes(m.text_data[start : start + m.text_size[tid]])
+    return raw.split(b"\0")[0].decode()
+
+
+def _check_kinematics(m, analytic: Plant, site, site_name, units, fail):
+    """The analytic forward kinematics must match the model's site at random joint positions."""
+    if analytic.n_dof != m.njnt or analytic.joint_units != units:
+        fail(
+            f"kinematics {analytic.name!r} is for joints {list(analytic.joint_units)}, "
+            f"the model has {list(units)}"
+        )
+    if site < 0:
+        fail(f"kinematics {analytic.name!r} needs a site named {site_name!r} at the end effector")
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(0)
+    with jax.enable_x64(True):
+        fk = jax.jit(analytic.forward_kinematics)
+        for _ in range(5):
+            q = rng.uniform(-1.0, 1.0, m.njnt) + np.where(np.asarray(units) == "m", 1.5, 0.0)
+            d.qpos[:] = q
+            mujoco.mj_kinematics(m, d)
+            x = np.asarray(fk(jnp.asarray(q)))
+            err = np.max(np.abs(d.site_xpos[site][: x.size] - x))
+            if err > _FK_CHECK_TOL:
+                fail(
+                    f"kinematics {analytic.name!r} does not match site {site_name!r}: "
+                    f"|Δx| = {err:.3g} m at q = {np.round(q, 3).tolist()}"
+                )
+
+
+def _plant(m: mujoco.MjModel, info: MJXModel, name: str) -> Plant:
+    n = m.njnt
+    act_of_joint = info.actuator_of_joint
+    joint_of_act = info.joint_of_actuator
+    gdir = info.gravity_direction
+    numerics = {
+        _name(m, mujoco.mjtObj.mjOBJ_NUMERIC, i): np.array(
+            m.numeric_data[m.numeric_adr[i] : m.numeric_adr[i] + m.numeric_size[i]]
+        )
+        for i in range(m.nnumeric)
+    }
+    defaults = dict(
+        body_mass=np.array(m.body_mass[1:]),
+        body_inertia=np.array(m.body_inertia[1:]),
+        armature=np.array(m.dof_armature),
+        b=np.array(m.dof_damping),
+        Fc=numerics.get(COULOMB_NUMERIC, np.zeros(n)),
+        v_s=np.asarray(numerics.get(VS_NUMERIC, [DEFAULT_V_S])[0]),
+        gear=np.array(m.actuator_gear[act_of_joint, 0]),
+        g=np.asarray(np.linalg.norm(m.opt.gravity)),
+    )
+
+    def default_params() -> MJXParams:
+        return MJXParams(**{k: jnp.asarray(v) for k, v in defaults.items()})
+
+    @functools.cache
+    def device_model(dtype: str):
+        # Built once per float type from the C model, outside any trace; float64 needs x64 on.
+        with jax.ensure_compile_time_eval(), jax.enable_x64(dtype == "float64"):
+            mx = mjx.put_model(m, impl="jax")
+            dx = mjx.make_data(mx, impl="jax")
+        return _cast(mx, dtype), _cast(dx, dtype)
+
+    def model_with(p: MJXParams, dtype):
+        mx, dx = device_model(jnp.dtype(dtype).name)
+        cast = lambda x: jnp.asarray(x, dtype)
+        mx = mx.replace(
+            body_mass=jnp.concatenate([mx.body_mass[:1], cast(p.body_mass)]),
+            body_inertia=jnp.concatenate([mx.body_inertia[:1], cast(p.body_inertia)]),
+            dof_armature=cast(p.armature),
+            dof_damping=cast(p.b),
+            actuator_gear=mx.actuator_gear.at[act_of_joint, 0].set(cast(p.gear)),
+            opt=mx.opt.replace(gravity=cast(p.g) * jnp.asarray(gdir, dtype)),
+        )
+        return mx, dx
+
+    def position_stage(p, q):
+        mx, dx = model_with(p, q.dtype)
+        return mx, mjx.fwd_position(mx, dx.replace(qpos=q))
+
+    def mass_matrix(p, q):
+        """M(q) (n, n) from MJX's composite rigid body algorithm (armature included)."""
+        mx, d = position_stage(p, q)
+        return mjx.full_m(mx, d).astype(q.dtype)
+
+    def bias(p, q, qd):
+        """C(q, q̇) q̇ + G(q) (n,): MJX's recursive Newton-Euler (``qfrc_bias``)."""
+        mx, d = position_stage(p, q)
+        return mjx.fwd_velocity(mx, d.replace(qvel=qd)).qfrc_bias.astype(q.dtype)
+
+    def gravity(p, q):
+        return bias(p, q, jnp.zeros_like(q))
+
+    def friction(p, qd):
+        return viscous_coulomb(p.b, p.Fc, p.v_s, qd)
+
+    def acceleration(p, q, qd, u):
+        """q̈ (n,) from ``mjx.forward``: ctrl = u per actuator, −F_c tanh(q̇/v_s) applied."""
+        mx, dx = model_with(p, q.dtype)
+        coulomb = jnp.asarray(p.Fc, q.dtype) * jnp.tanh(qd / jnp.asarray(p.v_s, q.dtype))
+        d = dx.replace(qpos=q, qvel=qd, ctrl=u[joint_of_act], qfrc_applied=-coulomb)
+        # MJX makes some intermediates in the default float type (float64 under x64): cast back.
+        return mjx.forward(mx, d).qacc.astype(q.dtype)
+
+    fk, ik = None, None
+    if info.kinematics is not None:
+        fk = KINEMATICS[info.kinematics].forward_kinematics
+        ik = KINEMATICS[info.kinematics].inverse_kinematics
+    elif info.site >= 0:
+        site = info.site
+
+        def fk(q):
+            """End-effector site position (3,) in m (MJX forward kinematics)."""
+            mx, dx = device_model(jnp.dtype(q.dtype).name)
+            return mjx.kinematics(mx, dx.replace(qpos=q)).site_xpos[site].astype(q.dtype)
+
+    return Plant(
+        name=name,
+        joint_names=info.joint_names,
+        joint_units=info.joint_units,
+        mass_matrix=mass_matrix,
+        coriolis=christoffel_coriolis(mass_matrix),
+        gravity=gravity,
+        friction=friction,
+        default_params=default_params,
+        forward_kinematics=fk,
+        inverse_kinematics=ik,
+        bias_fn=bias,
+        acceleration_fn=acceleration,
+    )
+
+
+def _cast(tree, dtype: str):
+    """Floating leaves of an MJX pytree to ``dtype`` (integers and static numpy fields stay)."""
+
+    def f(x):
+        if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jnp.floating):
+            return x.astype(dtype)
+        return x
+
+    return jax.tree_util.tree_map(f, tree)
