@@ -131,6 +131,15 @@ PLUGINS: dict[str, tuple[str, str]] = {
         "smrlc_jax.cli_reproduce",
         "reproduce the paper's experiments, figures and claims (Figs. 8-14)",
     ),
+    "sweep": (
+        "smrlc_jax.cli_sweep",
+        "Monte-Carlo robustness sweep over disturbance and mismatch samples",
+    ),
+    "bound": ("smrlc_jax.cli_bound", "the theorem's error bound (Sec. 2.3) for a config's gains"),
+    "tune": (
+        "smrlc_jax.cli_tune",
+        "tune gains by gradient descent (optax) against the simulated error or the bound",
+    ),
 }
 """Subcommands defined in other modules: name -> (module with add_arguments(p) and run(args), help)."""
 

@@ -386,7 +386,7 @@ def simulate(
             ee_max_error=acc.max_ee if has_fk else jnp.full((), jnp.nan, dtype),
         )
         if out is not None:
-            out = jax.tree_util.tree_map(lambda z: z.reshape((S,) + z.shape[4:]), out)
+            out = jax.tree_util.tree_map(lambda z: z.reshape((S,) + z.shape[3:]), out)
         return (c, C_rot), (met, out)
 
     q0 = jnp.asarray(ref.q[0], dtype)

@@ -202,3 +202,13 @@ def test_rolled_equals_unrolled(small):
     rr = _run(small, dataclasses.replace(small.experiment, loop="rolled"))
     ru = _run(small, dataclasses.replace(small.experiment, loop="unrolled"))
     np.testing.assert_allclose(rr.metrics.max_abs_error, ru.metrics.max_abs_error, rtol=1e-5)
+
+
+def test_trace_consistent_with_metrics(small):
+    """Full-rate traces reproduce the per-period metrics (same float32 numbers)."""
+    res = _run(small, dataclasses.replace(small.experiment, trace=True))
+    P, S, n = res.trace.e.shape
+    assert (P, S, n) == (small.experiment.periods, small.experiment.steps_per_period, 3)
+    np.testing.assert_allclose(np.abs(res.trace.e).max(axis=1), res.metrics.max_abs_error, rtol=1e-6)
+    np.testing.assert_allclose(np.abs(res.trace.u).max(axis=1), res.metrics.max_abs_torque, rtol=1e-6)
+    np.testing.assert_allclose(np.sqrt((res.trace.s**2).mean(axis=1)), res.metrics.rms_s, rtol=1e-4)

@@ -79,7 +79,9 @@ def vec(xs):
     whereas a concatenate ends a GPU fusion (one more kernel per substep).
     """
     n = len(xs)
-    ref = next(x for x in xs if not isinstance(x, int | float))
+    ref = next((x for x in xs if not isinstance(x, int | float)), None)
+    if ref is None:
+        raise ValueError("vec needs at least one array entry (the Python-number entries are zeros)")
     dtype = jnp.result_type(ref)
     out = None
     for i, x in enumerate(xs):
