@@ -55,8 +55,19 @@ SECTIONS = {
     },
     "timing": {"dt", "substeps", "integrator", "a", "delay"},
     "trajectory": None,  # depends on kind
-    "learning": {"law", "N", "kernel_slope", "kernel_span", "shape", "n_harmonics"},
-    "controller": {"reaching", "smc_scaling"},
+    "learning": {
+        "law",
+        "N",
+        "kernel_slope",
+        "kernel_span",
+        "shape",
+        "n_harmonics",
+        "leakage",
+        "dead_zone",
+        "projection",
+        "lowpass_hz",
+    },
+    "controller": {"reaching", "smc_scaling", "torque_limit"},
     "gains": set(GAIN_NAMES),
     "plant": None,  # depends on plant
     "nominal": None,
@@ -210,6 +221,14 @@ def from_dict(raw: dict, name: str = "config") -> Config:
     from smrlc_jax.plants.integrate import INTEGRATORS
     from smrlc_jax.sim import DTYPES
 
+    torque_limit = ct.get("torque_limit")
+    if torque_limit is not None:
+        tl = torque_limit if isinstance(torque_limit, list) else [torque_limit] * plant.n_dof
+        if len(tl) != plant.n_dof:
+            raise ConfigError(
+                f"[controller].torque_limit has {len(tl)} entries; give {plant.n_dof} (one per joint) or one"
+            )
+        torque_limit = tuple(_num("controller", "torque_limit", x, positive=True) for x in tl)
     delay = tm.get("delay", True)
     if not isinstance(delay, bool):
         raise ConfigError(f"[timing].delay = {delay!r} must be true or false")
@@ -230,6 +249,7 @@ def from_dict(raw: dict, name: str = "config") -> Config:
             "controller", "smc_scaling", ct.get("smc_scaling", "literal"), SMC_SCALINGS
         ),
         delay=delay,
+        torque_limit=torque_limit,
         dtype=_choice("experiment", "dtype", ex.get("dtype", "float32"), DTYPES),
         divergence_threshold=_num(
             "experiment",
@@ -294,8 +314,16 @@ def from_dict(raw: dict, name: str = "config") -> Config:
             "kernel_span": learning.kernel_span,
             "shape": learning.shape,
             "n_harmonics": learning.n_harmonics,
+            "leakage": learning.leakage,
+            "dead_zone": learning.dead_zone,
+            "projection": learning.projection,
+            "lowpass_hz": learning.lowpass_hz,
         },
-        "controller": {"reaching": exp.reaching, "smc_scaling": exp.smc_scaling},
+        "controller": {
+            "reaching": exp.reaching,
+            "smc_scaling": exp.smc_scaling,
+            **({"torque_limit": list(torque_limit)} if torque_limit else {}),
+        },
         "gains": {k: np.asarray(v).tolist() for k, v in gains._asdict().items()},
         "plant": _plain(params),
         "nominal": _plain(nominal),

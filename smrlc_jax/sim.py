@@ -44,7 +44,9 @@ class Experiment:
     periods: number of periods P; controller: 'pd' | 'smc' | 'smrlc'; reaching: 'sign' |
     'boundary'; smc_scaling: 'literal' | 'normalized'; delay: one-sample torque delay;
     banded: use the banded coefficient window when the law allows it (else dense, the
-    reference); trace: also return full-rate traces; remat: checkpoint each block (less memory
+    reference); torque_limit: per-joint actuator limit |u| ≤ u_max (N·m or N), applied to the
+    command (the integral ξ keeps integrating while saturated: no anti-windup, as in the paper);
+    trace: also return full-rate traces; remat: checkpoint each block (less memory
     for gradients); divergence_threshold: |e| (rad or m) beyond which a run counts as diverged.
     """
 
@@ -67,6 +69,7 @@ class Experiment:
     divergence_threshold: float = 10.0
     unroll: int = 1
     loop: str = "auto"
+    torque_limit: tuple[float, ...] | None = None
 
     @property
     def rolled(self) -> bool:
@@ -256,6 +259,10 @@ def simulate(
     has_fk = plant.forward_kinematics is not None
     ctrl = exp.controller
     rolled = exp.rolled
+    law = exp.learning
+    decay = float(np.exp(-law.leakage * a * dt))  # σ-modification over one learning interval
+    lp_alpha = float(1.0 - np.exp(-2 * np.pi * law.lowpass_hz * a * dt))
+    u_max = None if exp.torque_limit is None else jnp.asarray(exp.torque_limit, dtype)
 
     def measure(q, noise):
         qm = q
@@ -271,14 +278,22 @@ def simulate(
         e = qm - q_d
         xi = c.xi + e * dt
         s, e_dot = (e - c.e_prev) / dt + gains.Lambda * e + gains.Gamma * xi, (e - c.e_prev) / dt
-        S_acc, w_hat = c.S_acc + s * dt, c.w_hat
+        s_learn = s
+        if law.dead_zone > 0:
+            s_learn = jnp.sign(s) * jnp.maximum(jnp.abs(s) - law.dead_zone, 0.0)
+        S_acc, w_hat = c.S_acc + s_learn * dt, c.w_hat
         if learn_now:
+            if law.leakage > 0:
+                window = window * decay
             window = window - gains.K_L * u_loc[r][:, None] * S_acc[None, :]
-            w_hat = (
+            if law.projection > 0:
+                window = jnp.clip(window, -law.projection, law.projection)
+            w_new = (
                 unrolled_sum(w_loc[r][:, None] * window)
                 if B <= 64
                 else jnp.sum(w_loc[r][:, None] * window, axis=0)
             )
+            w_hat = w_hat + lp_alpha * (w_new - w_hat) if law.lowpass_hz > 0 else w_new
             S_acc = jnp.zeros_like(S_acc)
         if ctrl == "pd":
             u_cmd = feedback.pd(gains, e, e_dot)
@@ -289,6 +304,8 @@ def simulate(
             )
         else:
             u_cmd = feedback.smrlc(gains, s, w_hat, exp.reaching)
+        if u_max is not None:
+            u_cmd = jnp.clip(u_cmd, -u_max, u_max)
         u = c.u_prev if exp.delay else u_cmd
         d_ext = jnp.zeros_like(u)
         if dist.periodic_cos is not None:
@@ -363,6 +380,8 @@ def simulate(
             body, (c, acc, window), (x_b, jnp.arange(R), mn, tn), unroll=exp.unroll
         )
         C_rot = C_rot.at[:B].set(window)
+        if law.leakage > 0 and C_rot.shape[0] > B:  # the rest decays as the window did
+            C_rot = C_rot.at[B:].multiply(decay**R)
         if lay.shift:
             C_rot = jnp.roll(C_rot, -lay.shift, axis=0)
         return (c, acc, C_rot, t_off, kp), out

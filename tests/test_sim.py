@@ -209,6 +209,36 @@ def test_trace_consistent_with_metrics(small):
     res = _run(small, dataclasses.replace(small.experiment, trace=True))
     P, S, n = res.trace.e.shape
     assert (P, S, n) == (small.experiment.periods, small.experiment.steps_per_period, 3)
-    np.testing.assert_allclose(np.abs(res.trace.e).max(axis=1), res.metrics.max_abs_error, rtol=1e-6)
-    np.testing.assert_allclose(np.abs(res.trace.u).max(axis=1), res.metrics.max_abs_torque, rtol=1e-6)
+    np.testing.assert_allclose(
+        np.abs(res.trace.e).max(axis=1), res.metrics.max_abs_error, rtol=1e-6
+    )
+    np.testing.assert_allclose(
+        np.abs(res.trace.u).max(axis=1), res.metrics.max_abs_torque, rtol=1e-6
+    )
     np.testing.assert_allclose(np.sqrt((res.trace.s**2).mean(axis=1)), res.metrics.rms_s, rtol=1e-4)
+
+
+def test_robust_modifications_off_by_default_and_active_when_set(small):
+    """Leakage, dead zone, projection, low-pass and torque limit: zero values give the paper's
+    method exactly; set, each changes the run in the direction it should."""
+    base = _run(small)
+    law = small.experiment.learning
+
+    def with_law(**kw):
+        return _run(
+            small, dataclasses.replace(small.experiment, learning=dataclasses.replace(law, **kw))
+        )
+
+    zero = with_law(leakage=0.0, dead_zone=0.0, projection=0.0, lowpass_hz=0.0)
+    np.testing.assert_array_equal(zero.metrics.max_abs_error, base.metrics.max_abs_error)
+    leak = with_law(leakage=5.0)
+    assert float(jnp.abs(leak.coeffs).max()) < float(jnp.abs(base.coeffs).max())
+    proj = with_law(projection=1.0)
+    assert float(jnp.abs(proj.coeffs).max()) <= 1.0 + 1e-6
+    dz = with_law(dead_zone=1e3)  # a dead zone wider than any s: nothing is learned
+    assert float(jnp.abs(dz.coeffs).max()) == 0.0
+    lp = with_law(lowpass_hz=0.5)
+    assert not np.allclose(lp.metrics.max_abs_error, base.metrics.max_abs_error)
+    limit = (1.0, 5.0, 20.0)
+    sat = _run(small, dataclasses.replace(small.experiment, torque_limit=limit))
+    assert np.all(np.asarray(sat.metrics.max_abs_torque) <= np.asarray(limit) * (1 + 1e-6))

@@ -40,6 +40,13 @@ class LearningLaw:
     law: one of LAWS; N: number of shape functions (nodes) for nodal and direct-hat;
     kernel_slope: m of Eqs. 40-42 (1/s), span 2/m; shape: 'hat' or 'fourier' (direct law);
     n_harmonics: Fourier harmonics H (2H+1 functions) for shape='fourier'.
+
+    Robust modifications (not in the paper; all off by default, so the paper's method is exact):
+    leakage σ (1/s): σ-modification dĈ/dt = −K_L K s − σĈ, every coefficient decays at rate σ;
+    dead_zone d (units of s): learning uses sgn(s)·max(|s| − d, 0), so it stops inside |s| ≤ d;
+    projection c_max: coefficients are clipped to [−c_max, c_max] after each update;
+    lowpass_hz f_c (Hz): the learned feedforward passes a first-order low-pass (a causal
+    Q-filter) at the learning rate, ŵ ← ŵ + α(ŵ_new − ŵ), α = 1 − exp(−2π f_c aΔt).
     """
 
     law: str = "nodal"
@@ -47,6 +54,10 @@ class LearningLaw:
     kernel_slope: float = 2.0
     shape: str = "hat"
     n_harmonics: int = 20
+    leakage: float = 0.0
+    dead_zone: float = 0.0
+    projection: float = 0.0
+    lowpass_hz: float = 0.0
 
     @property
     def kernel_span(self) -> float:
