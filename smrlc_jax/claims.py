@@ -136,7 +136,12 @@ def _record(cid, criterion, measured, checks, summary, evaluable=True):
 
 def _too_few(cid, criterion, need, got):
     return _record(
-        cid, criterion, {"periods": got}, {}, f"not evaluable: needs ≥ {need} periods, ran {got}", False
+        cid,
+        criterion,
+        {"periods": got},
+        {},
+        f"not evaluable: needs ≥ {need} periods, ran {got}",
+        False,
     )
 
 
@@ -156,7 +161,10 @@ def claim_1(smrlc_z: np.ndarray, smc_z: Mapping[str, np.ndarray], *, n_learn: in
     ratio = float(E[n_learn - 1] / E[0])
     steps = E[1:n_learn] / E[: n_learn - 1]
     spreads = {k: _rel_spread(v) for k, v in smc_z.items()}
-    checks = {"smrlc_falls": ratio <= FALL_RATIO_MAX, "smrlc_monotone": np.all(steps <= 1 + MONOTONE_TOL)}
+    checks = {
+        "smrlc_falls": ratio <= FALL_RATIO_MAX,
+        "smrlc_monotone": np.all(steps <= 1 + MONOTONE_TOL),
+    }
     checks.update({f"{k}_flat": s <= FLAT_SPREAD_MAX for k, s in spreads.items()})
     measured = {
         "smrlc_max_error_z_mm": [_mm(x) for x in E],
@@ -182,11 +190,24 @@ def claim_2(err: np.ndarray, dt: float, T: float) -> dict:
     p, k = divmod(int(np.nanargmax(err)), S)
     t = k * dt
     checks = {"in_period_1": p == 0, "at_start": t <= START_FRACTION * T}
-    measured = {"period": p + 1, "t_s": t, "max_error_z_mm": _mm(err[p, k]), "window_s": START_FRACTION * T}
-    return _record("2", crit, measured, checks, f"max |e_Z| {_mm(err[p, k]):.2f} mm in period {p + 1} at t = {t:.2f} s")
+    measured = {
+        "period": p + 1,
+        "t_s": t,
+        "max_error_z_mm": _mm(err[p, k]),
+        "window_s": START_FRACTION * T,
+    }
+    return _record(
+        "2",
+        crit,
+        measured,
+        checks,
+        f"max |e_Z| {_mm(err[p, k]):.2f} mm in period {p + 1} at t = {t:.2f} s",
+    )
 
 
-def claim_3(rms_s_R: np.ndarray, smc_rms_s_R: Mapping[str, np.ndarray] | None = None, *, n_learn: int = 5) -> dict:
+def claim_3(
+    rms_s_R: np.ndarray, smc_rms_s_R: Mapping[str, np.ndarray] | None = None, *, n_learn: int = 5
+) -> dict:
     """The sliding variable shrinks with learning (Fig. 9): rms s_R, last period vs the first.
 
     rms_s_R: (P,) per-period RMS of SMRLC's R-axis sliding variable (m/s); smc_rms_s_R: the
@@ -200,7 +221,13 @@ def claim_3(rms_s_R: np.ndarray, smc_rms_s_R: Mapping[str, np.ndarray] | None = 
     measured = {"smrlc_rms_s_R": s.tolist(), "ratio_last_to_first": ratio}
     for k, v in (smc_rms_s_R or {}).items():
         measured[f"{k}_rms_s_R"] = np.asarray(v, dtype=np.float64).tolist()
-    return _record("3", crit, measured, {"shrinks": ratio <= SHRINK_RATIO_MAX}, f"rms s_R last/first = {ratio:.3f}")
+    return _record(
+        "3",
+        crit,
+        measured,
+        {"shrinks": ratio <= SHRINK_RATIO_MAX},
+        f"rms s_R last/first = {ratio:.3f}",
+    )
 
 
 def claim_4(series: Mapping[str, np.ndarray], *, n_learn: int = 5) -> dict:
@@ -224,7 +251,9 @@ def claim_4(series: Mapping[str, np.ndarray], *, n_learn: int = 5) -> dict:
         measured[f"{name}_share_by_period{n_learn}"] = frac
         measured[f"{name}_ratio_last_to_period{n_learn}"] = float(E[-1] / E[n_learn - 1])
         parts.append(f"{name} {100 * frac:.0f} %")
-    return _record("4", crit, measured, checks, f"share of reduction by period {n_learn}: " + ", ".join(parts))
+    return _record(
+        "4", crit, measured, checks, f"share of reduction by period {n_learn}: " + ", ".join(parts)
+    )
 
 
 def claim_5(square_z: np.ndarray, band_mm: float, *, n_learn: int = 5) -> dict:
@@ -237,11 +266,26 @@ def claim_5(square_z: np.ndarray, band_mm: float, *, n_learn: int = 5) -> dict:
     if E.shape[0] < n_learn:
         return _too_few("5", crit, n_learn, E.shape[0])
     worst = _mm(np.max(E[n_learn - 1 :]))
-    measured = {"max_error_z_mm_after_learning": worst, "band_mm": band_mm, "period1_max_error_z_mm": _mm(E[0])}
-    return _record("5", crit, measured, {"within_band": worst <= band_mm}, f"{worst:.3f} mm vs ±{band_mm} mm")
+    measured = {
+        "max_error_z_mm_after_learning": worst,
+        "band_mm": band_mm,
+        "period1_max_error_z_mm": _mm(E[0]),
+    }
+    return _record(
+        "5", crit, measured, {"within_band": worst <= band_mm}, f"{worst:.3f} mm vs ±{band_mm} mm"
+    )
 
 
-def claim_6(ee_last: np.ndarray, dt: float, T: float, corner_times, *, n_corners: int = 4, periods: int | None = None, n_learn: int = 5) -> dict:
+def claim_6(
+    ee_last: np.ndarray,
+    dt: float,
+    T: float,
+    corner_times,
+    *,
+    n_corners: int = 4,
+    periods: int | None = None,
+    n_learn: int = 5,
+) -> dict:
     """Square: the residual (last-period) end-effector errors peak at each of the corners.
 
     ee_last: (S,) end-effector error of SMRLC in the last period (m); corner_times: the
@@ -256,7 +300,14 @@ def claim_6(ee_last: np.ndarray, dt: float, T: float, corner_times, *, n_corners
         return _too_few("6", crit, n_learn, periods)
     corners = np.asarray(corner_times, dtype=np.float64)
     if corners.shape != (n_corners,):
-        return _record("6", crit, {"corners": corners.tolist()}, {}, f"not evaluable: path has {corners.size} corners", False)
+        return _record(
+            "6",
+            crit,
+            {"corners": corners.tolist()},
+            {},
+            f"not evaluable: path has {corners.size} corners",
+            False,
+        )
     ee = np.asarray(ee_last, dtype=np.float64)
     t = np.arange(ee.shape[0]) * dt
     d = np.abs(((t[:, None] - corners[None, :] + T / 2) % T) - T / 2)
@@ -264,11 +315,27 @@ def claim_6(ee_last: np.ndarray, dt: float, T: float, corner_times, *, n_corners
     peaks = np.array([np.max(ee[inside[:, i]]) for i in range(n_corners)])
     away = float(np.max(ee[~inside.any(axis=1)]))
     ratio = float(np.min(peaks) / away)
-    measured = {"corner_peaks_mm": [_mm(x) for x in peaks], "max_away_mm": _mm(away), "ratio": ratio}
-    return _record("6", crit, measured, {"peaks_at_corners": ratio >= CORNER_PEAK_RATIO_MIN}, f"smallest corner peak / max elsewhere = {ratio:.2f}")
+    measured = {
+        "corner_peaks_mm": [_mm(x) for x in peaks],
+        "max_away_mm": _mm(away),
+        "ratio": ratio,
+    }
+    return _record(
+        "6",
+        crit,
+        measured,
+        {"peaks_at_corners": ratio >= CORNER_PEAK_RATIO_MIN},
+        f"smallest corner peak / max elsewhere = {ratio:.2f}",
+    )
 
 
-def claim_7(smrlc_z: Mapping[str, np.ndarray], smc_z: Mapping[str, np.ndarray], variant: str, *, n_learn: int = 5) -> dict:
+def claim_7(
+    smrlc_z: Mapping[str, np.ndarray],
+    smc_z: Mapping[str, np.ndarray],
+    variant: str,
+    *,
+    n_learn: int = 5,
+) -> dict:
     """SMRLC outperforms SMC: after learning, SMRLC's max |e_Z| is below the SMC's, on each path.
 
     smrlc_z, smc_z: {trajectory: (P,) per-period max |e_Z| (m)}; variant: which SMC
@@ -288,7 +355,11 @@ def claim_7(smrlc_z: Mapping[str, np.ndarray], smc_z: Mapping[str, np.ndarray], 
     return _record(cid, crit, measured, checks, f"SMRLC vs SMC {variant}: " + ", ".join(parts))
 
 
-def claim_8(pd_ee: Mapping[str, np.ndarray], smrlc_ee: Mapping[str, np.ndarray], pd_gap: Mapping[str, np.ndarray]) -> dict:
+def claim_8(
+    pd_ee: Mapping[str, np.ndarray],
+    smrlc_ee: Mapping[str, np.ndarray],
+    pd_gap: Mapping[str, np.ndarray],
+) -> dict:
     """PD is comparable to SMRLC's first period, and its end point does not return to its start.
 
     pd_ee, smrlc_ee: {trajectory: (P,) per-period max end-effector error (m)}; pd_gap:
@@ -296,7 +367,8 @@ def claim_8(pd_ee: Mapping[str, np.ndarray], smrlc_ee: Mapping[str, np.ndarray],
     """
     crit = (
         f"on each path, 1/{COMPARABLE_FACTOR} ≤ PD's max ee error in period 1 / SMRLC's ≤ "
-        f"{COMPARABLE_FACTOR}, and PD's ee error at the end of every period ≥ {ENDPOINT_GAP_MIN * 1e3} mm"
+        f"{COMPARABLE_FACTOR}, and PD's ee error at the end of every period ≥ "
+        f"{ENDPOINT_GAP_MIN * 1e3} mm"
     )
     checks, measured, parts = {}, {}, []
     for name in pd_ee:
@@ -334,14 +406,28 @@ def claim_9(
     )
     if periods is not None and periods < n_learn:
         return _too_few("9", crit, n_learn, periods)
-    checks, measured, parts = {}, {"chattering_measure": "RMS of u(k) − u(k−1) over the last period"}, []
+    checks, measured, parts = (
+        {},
+        {"chattering_measure": "RMS of u(k) − u(k−1) over the last period"},
+        [],
+    )
     for name in chatter_sign:
-        r = np.asarray(chatter_boundary[name], dtype=np.float64) / np.asarray(chatter_sign[name], dtype=np.float64)
+        r = np.asarray(chatter_boundary[name], dtype=np.float64) / np.asarray(
+            chatter_sign[name], dtype=np.float64
+        )
         tr = float(ee_boundary[name] / ee_sign[name])
         checks[f"{name}_less_chattering"] = np.all(r <= CHATTER_RATIO_MAX)
         checks[f"{name}_similar_tracking"] = tr <= SIMILAR_TRACKING_MAX
-        measured[f"{name}_chattering_sign"] = dict(zip(joint_names, np.asarray(chatter_sign[name], dtype=np.float64).tolist(), strict=True))
-        measured[f"{name}_chattering_boundary"] = dict(zip(joint_names, np.asarray(chatter_boundary[name], dtype=np.float64).tolist(), strict=True))
+        measured[f"{name}_chattering_sign"] = dict(
+            zip(joint_names, np.asarray(chatter_sign[name], dtype=np.float64).tolist(), strict=True)
+        )
+        measured[f"{name}_chattering_boundary"] = dict(
+            zip(
+                joint_names,
+                np.asarray(chatter_boundary[name], dtype=np.float64).tolist(),
+                strict=True,
+            )
+        )
         measured[f"{name}_chattering_ratio_max"] = float(np.max(r))
         measured[f"{name}_tracking_ratio"] = tr
         parts.append(f"{name} Δu ratio ≤ {np.max(r):.2f}, tracking ×{tr:.2f}")
@@ -367,7 +453,10 @@ def evaluate(runs: Mapping[str, Mapping[str, RunData]], paper: Mapping) -> list[
     z = {name: {k: r.max_abs_error[:, iz] for k, r in tr.items()} for name, tr in runs.items()}
     ee = {name: {k: np.max(r.ee_error, axis=1) for k, r in tr.items()} for name, tr in runs.items()}
     paths = tuple(runs)
-    smc = {"smc_literal": z["circle"]["smc_literal"], "smc_normalized": z["circle"]["smc_normalized"]}
+    smc = {
+        "smc_literal": z["circle"]["smc_literal"],
+        "smc_normalized": z["circle"]["smc_normalized"],
+    }
 
     def last(tr, k):
         return {p: v[k][-1] for p, v in tr.items()}
@@ -375,7 +464,10 @@ def evaluate(runs: Mapping[str, Mapping[str, RunData]], paper: Mapping) -> list[
     records = [
         (claim_1(z["circle"]["smrlc"], smc, n_learn=n_learn), (c,)),
         (claim_2(np.abs(c["smrlc"].e[..., iz]), c["smrlc"].dt, c["smrlc"].T), (c,)),
-        (claim_3(c["smrlc"].rms_s[:, iR], {k: c[k].rms_s[:, iR] for k in smc}, n_learn=n_learn), (c,)),
+        (
+            claim_3(c["smrlc"].rms_s[:, iR], {k: c[k].rms_s[:, iR] for k in smc}, n_learn=n_learn),
+            (c,),
+        ),
         (claim_4({p: z[p]["smrlc"] for p in paths}, n_learn=n_learn), (c, sq)),
         (claim_5(z["square"]["smrlc"], float(res["square_error_band_mm"]), n_learn=n_learn), (sq,)),
         (
@@ -392,7 +484,12 @@ def evaluate(runs: Mapping[str, Mapping[str, RunData]], paper: Mapping) -> list[
         ),
     ]
     for variant in ("literal", "normalized"):
-        rec = claim_7({p: z[p]["smrlc"] for p in paths}, {p: z[p][f"smc_{variant}"] for p in paths}, variant, n_learn=n_learn)
+        rec = claim_7(
+            {p: z[p]["smrlc"] for p in paths},
+            {p: z[p][f"smc_{variant}"] for p in paths},
+            variant,
+            n_learn=n_learn,
+        )
         records.append((rec, (c, sq)))
     records.append(
         (
@@ -424,10 +521,17 @@ def evaluate(runs: Mapping[str, Mapping[str, RunData]], paper: Mapping) -> list[
         text = paper["claims"][base]
         if base == "7":
             variant = {"7a": "literal", "7b": "torque-normalised"}.get(rec["id"], rec["id"][2:])
-            text = {**text, "text": f"{text['text']} ({variant} SMC)"}
+            text = {**text, "text": f"{text['text'].rstrip('.')} ({variant} SMC)."}
         if not all(_ok(u) for u in used):
             rec = {**rec, "passed": False, "summary": "a run diverged: " + rec["summary"]}
-        out.append({"id": rec["id"], "claim": text["text"], "where": text["where"], **{k: v for k, v in rec.items() if k != "id"}})
+        out.append(
+            {
+                "id": rec["id"],
+                "claim": text["text"],
+                "where": text["where"],
+                **{k: v for k, v in rec.items() if k != "id"},
+            }
+        )
     return out
 
 
@@ -443,17 +547,29 @@ def robustness(verdicts: Mapping[str, list[dict]], baseline: str = "baseline") -
     for i, rec in enumerate(base):
         by = {v: bool(recs[i]["passed"]) for v, recs in verdicts.items()}
         flips = [v for v, p in by.items() if p != rec["passed"]]
-        rows.append({"id": rec["id"], "claim": rec["claim"], "baseline": bool(rec["passed"]), "by_variant": by, "robust": not flips, "flips": flips})
+        rows.append(
+            {
+                "id": rec["id"],
+                "claim": rec["claim"],
+                "baseline": bool(rec["passed"]),
+                "by_variant": by,
+                "robust": not flips,
+                "flips": flips,
+            }
+        )
     return rows
 
 
-def claims_markdown(records: list[dict], *, title: str = "Claims of Liu & Lee (2000) in simulation") -> str:
+def claims_markdown(
+    records: list[dict], *, title: str = "Claims of Liu & Lee (2000) in simulation"
+) -> str:
     """A Markdown table of claim records: id, claim, criterion, measured, result."""
     n = sum(r["passed"] for r in records)
     lines = [
         f"# {title}",
         "",
-        f"{n} of {len(records)} claims pass. Thresholds: `smrlc_jax/claims.py`; numbers in `claims.json`.",
+        f"{n} of {len(records)} claims pass. "
+        "Thresholds: `smrlc_jax/claims.py`; numbers in `claims.json`.",
         "",
         "| id | claim (paper) | criterion | measured | result |",
         "|---|---|---|---|---|",

@@ -32,7 +32,7 @@ RUNS = {
     "smc_normalized": ("smc", {"smc_scaling": "normalized"}),
     "pd": ("pd", {}),
 }
-"""Run label → (controller, [controller] overrides). The labels are those ``claims.evaluate`` reads."""
+"""Run label → (controller, [controller] overrides); ``claims.evaluate`` reads these labels."""
 
 LABELS = {
     "smrlc": "SMRLC (Eq. 20, sgn)",
@@ -48,7 +48,9 @@ _PLANE_AXES = {"xy": (0, 1), "yz": (1, 2), "xz": (0, 2)}
 def add_arguments(p) -> None:
     p.add_argument("--out", default=OUT_DEFAULT, help=f"output folder (default {OUT_DEFAULT})")
     p.add_argument("--force", action="store_true", help="replace results already in the folder")
-    p.add_argument("--periods", type=int, help="periods per run (default: the experiment files', 10)")
+    p.add_argument(
+        "--periods", type=int, help="periods per run (default: the experiment files', 10)"
+    )
     p.add_argument("--dtype", choices=["float32", "float64"], help="floating-point precision")
     p.add_argument(
         "--sensitivity",
@@ -82,7 +84,10 @@ def run_configs(plan: dict, *, periods=None, dtype=None, dt=None) -> dict:
         tm = {"dt": dt} if dt is not None else {}
         out[name] = {
             label: config.load(
-                config.DATA_DIR / rel, experiment={**ex, "controller": ctrl}, controller=dict(ct), timing=tm
+                config.DATA_DIR / rel,
+                experiment={**ex, "controller": ctrl},
+                controller=dict(ct),
+                timing=tm,
             )
             for label, (ctrl, ct) in RUNS.items()
         }
@@ -102,7 +107,10 @@ def param_variants(params, nominal, sens: dict) -> dict:
     for group in ("friction", "masses", "model_error"):
         bad = sorted(set(sens[group]) - set(params._fields))
         if bad:
-            raise ConfigError(f"[sensitivity].{group} names {bad}; the plant's parameters are {list(params._fields)}")
+            raise ConfigError(
+                f"[sensitivity].{group} names {bad}; "
+                f"the plant's parameters are {list(params._fields)}"
+            )
     out = {"baseline": (params, nominal, "the defaults of the experiment files")}
     scales = ((1 / f, f"/{f:g}"), (f, f"*{f:g}"))
 
@@ -118,18 +126,25 @@ def param_variants(params, nominal, sens: dict) -> dict:
     for s, tag in scales:
         nom = nominal._replace(
             **{
-                k: np.maximum(0.0, np.asarray(getattr(params, k)) + s * (np.asarray(getattr(nominal, k)) - np.asarray(getattr(params, k))))
+                k: np.maximum(
+                    0.0,
+                    np.asarray(getattr(params, k))
+                    + s * (np.asarray(getattr(nominal, k)) - np.asarray(getattr(params, k))),
+                )
                 for k in keys
             }
         )
-        desc = f"the SMC's model error × {s:g} (nominal = true + {s:g}·(nominal − true) for {', '.join(keys)})"
+        desc = (
+            f"the SMC's model error × {s:g} "
+            f"(nominal = true + {s:g}·(nominal − true) for {', '.join(keys)})"
+        )
         out["model_error" + tag] = (params, nom, desc)
     return out
 
 
 @functools.cache
 def _batched(exp):
-    """``simulate`` for one Experiment, vmapped over (true params, nominal params); compiled once."""
+    """``simulate`` for one Experiment, vmapped over (true, nominal) params; compiled once."""
     import jax
 
     from smrlc_jax.sim import simulate
@@ -137,20 +152,23 @@ def _batched(exp):
     return jax.jit(jax.vmap(functools.partial(simulate, exp), in_axes=(None, 0, 0, None, None)))
 
 
-def _simulate_batch(cfg, variants: list[tuple]):
-    """Run one config over stacked parameter variants; NumPy (metrics, diverged, trace)."""
+def _simulate_batch(cfg, param_sets: list[tuple]):
+    """One config over stacked (true, nominal) parameter sets → NumPy (metrics, diverged, trace)."""
     import jax
 
     exp = dataclasses.replace(cfg.experiment, trace=True)
-    stack = lambda trees: jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *trees)
-    params = stack([v[0] for v in variants])
-    nominal = stack([v[1] for v in variants])
+    stack = lambda trees: jax.tree_util.tree_map(
+        lambda *xs: np.stack([np.asarray(x) for x in xs]), *trees
+    )
+    params = stack([p for p, _ in param_sets])
+    nominal = stack([nom for _, nom in param_sets])
     res = _batched(exp)(cfg.gains, params, nominal, cfg.disturbance, jax.random.key(cfg.seed))
     return jax.device_get((res.metrics, res.diverged, res.trace))
 
 
-def _ee_error(exp, q: np.ndarray) -> np.ndarray:
-    """‖FK(q) − FK(q_d)‖ at every step, q: (P, S, n) → (P, S) (m), in float64."""
+def _ee_error(exp, q: np.ndarray):
+    """End-effector error at every step, in float64: q (P, S, n) → (‖FK(q) − FK(q_d)‖ (P, S) in m,
+    FK(q) (P, S, 3), FK(q_d) (S, 3))."""
     import jax
     import jax.numpy as jnp
 
@@ -205,10 +223,10 @@ def simulate_all(jobs: list[tuple], n_jobs: int | None = None) -> list:
     """Run (config, variants) jobs, several compiling at once (XLA compiles outside the GIL)."""
     from smrlc_jax import trajectory as traj
 
-    for cfg, _ in jobs:  # tabulate each reference once, before the threads share the cache
-        traj.reference(cfg.experiment.path, cfg.experiment.plant, cfg.experiment.dt)
     workers = max(1, min(len(jobs), n_jobs or os.cpu_count() or 1))
+    refs = {(c.experiment.path, c.experiment.plant, c.experiment.dt) for c, _ in jobs}
     with ThreadPoolExecutor(max_workers=workers) as pool:
+        list(pool.map(lambda key: traj.reference(*key), refs))  # each table once, in parallel
         return list(pool.map(lambda job: _simulate_batch(*job), jobs))
 
 
@@ -240,7 +258,13 @@ def make_figures(fig_dir: Path, runs: dict, full: dict, paper: dict) -> list[Pat
 
     def smc_vs_smrlc(name, field, idx, scale):
         return [
-            ("(a) sliding mode control", {LABELS[k]: signal(name, k, field, idx, scale) for k in ("smc_literal", "smc_normalized")}),
+            (
+                "(a) sliding mode control",
+                {
+                    LABELS[k]: signal(name, k, field, idx, scale)
+                    for k in ("smc_literal", "smc_normalized")
+                },
+            ),
             ("(b) the present method", {LABELS["smrlc"]: signal(name, "smrlc", field, idx, scale)}),
         ]
 
@@ -278,7 +302,11 @@ def make_figures(fig_dir: Path, runs: dict, full: dict, paper: dict) -> list[Pat
         magnify = _magnification(d, f["p"][0][:, ax])  # the same for both, so they compare
         for fig_no, period in ((first, 1), (fifth, min(5, P))):
             m = f["p"][period - 1][:, ax]
-            note = "" if (fig_no == first or period == 5) else f" (only {P} periods run: period {period})"
+            note = (
+                ""
+                if (fig_no == first or period == 5)
+                else f" (only {P} periods run: period {period})"
+            )
             files.append(
                 plots.path_tracking(
                     d,
@@ -291,7 +319,10 @@ def make_figures(fig_dir: Path, runs: dict, full: dict, paper: dict) -> list[Pat
             )
     files.append(
         plots.per_period(
-            [(name, {LABELS[k]: 1e3 * np.max(r.ee_error, axis=1) for k, r in tr.items()}) for name, tr in runs.items()],
+            [
+                (name, {LABELS[k]: 1e3 * np.max(r.ee_error, axis=1) for k, r in tr.items()})
+                for name, tr in runs.items()
+            ],
             fig_dir / "per_period_max_error.png",
             ylabel="max end-effector error (mm)",
             title="Per-period max end-effector error of every controller",
@@ -306,7 +337,10 @@ def make_figures(fig_dir: Path, runs: dict, full: dict, paper: dict) -> list[Pat
             t_win,
             [
                 ("sgn(s) (Eq. 20)", {LABELS["smrlc"]: r.u[-1, win, iR]}),
-                ("boundary layer s/(|s| + δ) (Eq. 36)", {LABELS["smrlc_boundary"]: rb.u[-1, win, iR]}),
+                (
+                    "boundary layer s/(|s| + δ) (Eq. 36)",
+                    {LABELS["smrlc_boundary"]: rb.u[-1, win, iR]},
+                ),
             ],
             fig_dir / "boundary_layer_torque_R.png",
             ylabel="u_R (N)",
@@ -334,17 +368,36 @@ def format_claims(records: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _evaluate(cfgs, results_by_job, index, i, paper):
-    """Claims for batch member i, plus (runs, full traces) for the figures."""
+def _evaluate(cfgs, results, i, paper):
+    """Claims for batch member i of one group of runs, plus (runs, full traces) for figures.
+
+    cfgs: {trajectory: {label: Config}}; results: {(trajectory, label): simulation output}.
+    """
     from smrlc_jax.claims import evaluate
 
     runs, full = {}, {}
     for name, labels in cfgs.items():
         runs[name], full[name] = {}, {}
         for label, cfg in labels.items():
-            met, div, tr = results_by_job[index[(name, label)]]
-            runs[name][label], full[name][label] = _run_data(dataclasses.replace(cfg.experiment, trace=True), met, div, tr, i)
+            met, div, tr = results[(name, label)]
+            exp = dataclasses.replace(cfg.experiment, trace=True)
+            runs[name][label], full[name][label] = _run_data(exp, met, div, tr, i)
     return evaluate(runs, paper), runs, full
+
+
+def _sensitivity(groups, results, variants, paper, records) -> tuple[list[dict], dict, dict]:
+    """Claims under every variant: robustness rows, descriptions and the records per variant."""
+    from smrlc_jax import claims as cl
+
+    verdicts, desc = {"baseline": records}, {"baseline": variants["baseline"][2]}
+    for i, v in enumerate(list(variants)[1:], start=1):
+        verdicts[v] = _evaluate(groups["base"], results["base"], i, paper)[0]
+        desc[v] = variants[v][2]
+    for tag, cfgs in groups.items():
+        if tag != "base":
+            verdicts[tag] = _evaluate(cfgs, results[tag], 0, paper)[0]
+            desc[tag] = f"sampling time Δt = {cfgs['circle']['smrlc'].experiment.dt * 1e3:g} ms"
+    return cl.robustness(verdicts), desc, verdicts
 
 
 def run(args) -> int:
@@ -373,84 +426,80 @@ def run(args) -> int:
         jax.config.update("jax_enable_x64", True)
 
     plan, paper = read_plan(), read_paper()
-    cfgs = run_configs(plan, periods=args.periods, dtype=args.dtype)
-    any_cfg = cfgs["circle"]["smrlc"]
-    P = any_cfg.experiment.periods
+    groups = {"base": run_configs(plan, periods=args.periods, dtype=args.dtype)}
+    base = groups["base"]["circle"]["smrlc"]
+    P = base.experiment.periods
     sens = plan["sensitivity"]
-    variants = (
-        param_variants(any_cfg.plant_params, any_cfg.nominal_params, sens)
-        if args.sensitivity
-        else {"baseline": (any_cfg.plant_params, any_cfg.nominal_params, "the defaults")}
-    )
-    n_runs = sum(len(v) for v in cfgs.values())
-    print(
-        f"reproduce: {n_runs} runs (circle and square × {', '.join(RUNS)}), {P} periods each"
-        + (f", {len(variants)} parameter variants" if args.sensitivity else "")
-    )
+    variants = {"baseline": (base.plant_params, base.nominal_params, "the experiment files")}
+    if args.sensitivity:
+        variants = param_variants(base.plant_params, base.nominal_params, sens)
+        if sens.get("dt", False):
+            f = float(sens["factor"])
+            for s, tag in ((1 / f, f"/{f:g}"), (f, f"*{f:g}")):
+                dt = base.experiment.dt * s
+                groups["dt" + tag] = run_configs(
+                    plan, periods=args.periods, dtype=args.dtype, dt=dt
+                )
+    n_var = len(variants) + len(groups) - 2
+    sens_txt = f"; sensitivity: {n_var} variants" if args.sensitivity else ""
+    print(f"reproduce: circle and square × {', '.join(RUNS)}, {P} periods each{sens_txt}")
     if P < 10:
         print(f"note: {P} periods; claims that need more periods are reported as not evaluable")
 
-    jobs, index = [], {}
-    for name, labels in cfgs.items():
-        for label, cfg in labels.items():
-            index[(name, label)] = len(jobs)
-            jobs.append((cfg, list(variants.values())))
-    dt_cfgs = {}
-    if args.sensitivity and sens.get("dt", False):
-        f = float(sens["factor"])
-        for s, tag in ((1 / f, f"/{f:g}"), (f, f"*{f:g}")):
-            dt_cfgs["dt" + tag] = run_configs(plan, periods=args.periods, dtype=args.dtype, dt=any_cfg.experiment.dt * s)
-        for tag, cs in dt_cfgs.items():
-            for name, labels in cs.items():
-                for label, cfg in labels.items():
-                    index[(tag, name, label)] = len(jobs)
-                    jobs.append((cfg, [(cfg.plant_params, cfg.nominal_params, "")]))
-    results = simulate_all(jobs, args.jobs)
+    keys, jobs = [], []
+    param_sets = [(p, nom) for p, nom, _ in variants.values()]
+    for tag, cfgs in groups.items():
+        for name, labels in cfgs.items():
+            for label, cfg in labels.items():
+                keys.append((tag, name, label))
+                jobs.append(
+                    (cfg, param_sets if tag == "base" else [(cfg.plant_params, cfg.nominal_params)])
+                )
+    results = {tag: {} for tag in groups}
+    for (tag, name, label), res in zip(keys, simulate_all(jobs, args.jobs), strict=True):
+        results[tag][(name, label)] = res
     t_sim = time.perf_counter() - t0
 
-    records, runs, full = _evaluate(cfgs, results, index, 0, paper)
-    fig_dir = out / "figures"
-    figures = make_figures(fig_dir, runs, full, paper)
-
-    run_records = []
-    for name, labels in cfgs.items():
-        for label, cfg in labels.items():
-            met, div, _ = results[index[(name, label)]]
-            rec = simulation_record(cfg, _sim_result(met, div, 0))
-            run_records.append({"trajectory": name, "run": label, "description": LABELS[label], **rec})
-
-    written = []
-    written.append(write_json(out / "claims.json", records))
-    written.append(write_atomic(out / "claims.md", cl.claims_markdown(records)))
-
+    records, runs, full = _evaluate(groups["base"], results["base"], 0, paper)
+    figures = make_figures(out / "figures", runs, full, paper)
+    written = [
+        write_json(out / "claims.json", records),
+        write_atomic(out / "claims.md", cl.claims_markdown(records)),
+    ]
     if args.sensitivity:
-        verdicts = {"baseline": records}
-        names = list(variants)
-        for i, v in enumerate(names[1:], start=1):
-            verdicts[v] = _evaluate(cfgs, results, index, i, paper)[0]
-        for tag, cs in dt_cfgs.items():
-            sub = {k: v for k, v in index.items() if k[0] == tag}
-            sub_index = {(n, lab): j for (_, n, lab), j in sub.items()}
-            verdicts[tag] = _evaluate(cs, results, sub_index, 0, paper)[0]
-        desc = {v: variants[v][2] for v in names}
-        desc.update({tag: f"sampling time Δt = {cs['circle']['smrlc'].experiment.dt * 1e3:g} ms" for tag, cs in dt_cfgs.items()})
-        rows = cl.robustness(verdicts)
-        written.append(write_json(out / "sensitivity.json", {"descriptions": desc, "robustness": rows, "claims": verdicts}))
+        rows, desc, verdicts = _sensitivity(groups, results, variants, paper, records)
+        sens_out = {"descriptions": desc, "robustness": rows, "claims": verdicts}
+        written.append(write_json(out / "sensitivity.json", sens_out))
         written.append(write_atomic(out / "sensitivity.md", cl.robustness_markdown(rows, desc)))
-    elif args.force:
+    else:  # a --force run must not leave an older sensitivity report beside new claims
         for stale in ("sensitivity.json", "sensitivity.md"):
             (out / stale).unlink(missing_ok=True)
 
+    run_records = []
+    for name, labels in groups["base"].items():
+        for label, cfg in labels.items():
+            met, div, _ = results["base"][(name, label)]
+            rec = simulation_record(cfg, _sim_result(met, div, 0))
+            run_records.append(
+                {"trajectory": name, "run": label, "description": LABELS[label], **rec}
+            )
     wall = time.perf_counter() - t0
     summary = {
         "command": "smrlc reproduce",
         "periods": P,
         "sensitivity": bool(args.sensitivity),
-        "provenance": provenance(config={n: labels["smrlc"].resolved for n, labels in cfgs.items()}, seed=any_cfg.seed),
+        "provenance": provenance(
+            config={n: labels["smrlc"].resolved for n, labels in groups["base"].items()},
+            seed=base.seed,
+        ),
         "plan": plan,
         "paper_data": "data/paper/liu_lee_2000.toml",
         "runs": run_records,
-        "claims": {"passed": sum(r["passed"] for r in records), "total": len(records), "file": "claims.json"},
+        "claims": {
+            "passed": sum(r["passed"] for r in records),
+            "total": len(records),
+            "file": "claims.json",
+        },
         "files": sorted(str(p.relative_to(out)) for p in [*written, *figures]),
         "wall_s": {"simulation": t_sim, "total": wall},
     }
@@ -460,7 +509,10 @@ def run(args) -> int:
     if args.sensitivity:
         robust = [r["id"] for r in rows if r["robust"]]
         fragile = [f"{r['id']} ({', '.join(r['flips'])})" for r in rows if not r["robust"]]
-        print(f"sensitivity: robust {', '.join(robust) or 'none'}; verdict changes: {'; '.join(fragile) or 'none'}")
+        print(
+            f"sensitivity: same verdict under every variant: {', '.join(robust) or 'none'}; "
+            f"verdict changes: {'; '.join(fragile) or 'none'}"
+        )
     print(
         f"wrote {out}/: claims.md, claims.json, summary.json"
         + (", sensitivity.md, sensitivity.json" if args.sensitivity else "")

@@ -170,7 +170,7 @@ def reference(path, plant, dt: float) -> Reference:
             return q, qd, qdd
 
         t = jnp.arange(S, dtype=jnp.float64) * dt
-        q, qd, qdd = jax.vmap(derivs)(t)
+        q, qd, qdd = jax.jit(jax.vmap(derivs))(t)
         qT, qdT, _ = derivs(jnp.asarray(path.T, dtype=jnp.float64))
         q, qd, qdd, qT, qdT = (np.asarray(x) for x in (q, qd, qdd, qT, qdT))
     if q.shape[1] != plant.n_dof:
