@@ -26,7 +26,7 @@ from smrlc_jax.control.learning import (
     layout,
     tables,
 )
-from smrlc_jax.control.sliding import REACHING
+from smrlc_jax.control.sliding import REACHING, sliding_surface
 from smrlc_jax.disturbance import NO_DISTURBANCE, Disturbance
 from smrlc_jax.gains import Gains
 from smrlc_jax.plants.base import Plant, unrolled_sum
@@ -238,9 +238,7 @@ def simulate(
     S, a, dt, P = exp.steps_per_period, exp.a, exp.dt, exp.periods
     lay = exp.learning_layout()
     R, nb, B = lay.R, lay.n_blocks, lay.B
-    M = (lay.u_loc.shape[1] if not lay.banded else None) if exp.controller == "smrlc" else 1
-    if exp.controller == "smrlc" and lay.banded:
-        M = tables(exp.learning, exp.T, exp.dt, exp.a)[0].shape[1]
+    M = tables(exp.learning, exp.T, exp.dt, exp.a)[0].shape[1] if exp.controller == "smrlc" else 1
 
     def blocks(x):  # (S, ...) -> (nb, R, a, ...)
         return jnp.asarray(np.reshape(x, (nb, R, a) + x.shape[1:]), dtype)
@@ -277,7 +275,7 @@ def simulate(
         qm = measure(c.q, noises[0][i] if noises[0] is not None else None)
         e = qm - q_d
         xi = c.xi + e * dt
-        s, e_dot = (e - c.e_prev) / dt + gains.Lambda * e + gains.Gamma * xi, (e - c.e_prev) / dt
+        s, e_dot = sliding_surface(e, c.e_prev, xi, gains.Lambda, gains.Gamma, dt)
         s_learn = s
         if law.dead_zone > 0:
             s_learn = jnp.sign(s) * jnp.maximum(jnp.abs(s) - law.dead_zone, 0.0)
@@ -415,8 +413,7 @@ def simulate(
     e0 = measure(q0, None) - jnp.asarray(ref.q[0], dtype)
     zeros = jnp.zeros((n,), dtype)
     c0 = _Carry(q=q0, qd=qd0, e_prev=e0, xi=zeros, u_prev=zeros, S_acc=zeros, w_hat=zeros)
-    M_coef = M if ctrl == "smrlc" else 1
-    C0 = jnp.zeros((M_coef, n), dtype) if init_coeffs is None else jnp.asarray(init_coeffs, dtype)
+    C0 = jnp.zeros((M, n), dtype) if init_coeffs is None else jnp.asarray(init_coeffs, dtype)
     C_rot0 = jnp.roll(C0, lay.h, axis=0) if lay.h else C0
     (c_end, C_rot), (met, out) = jax.lax.scan(period, (c0, C_rot0), jnp.arange(P))
     coeffs = jnp.roll(C_rot, -lay.h, axis=0) if lay.h else C_rot
