@@ -140,6 +140,7 @@ PLUGINS: dict[str, tuple[str, str]] = {
         "smrlc_jax.cli_tune",
         "tune gains by gradient descent (optax) against the simulated error or the bound",
     ),
+    "show": ("smrlc_jax.cli_show", "print a results file's table again"),
 }
 """Subcommands defined in other modules: name -> (module with add_arguments(p) and run(args), help)."""
 

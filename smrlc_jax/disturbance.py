@@ -17,6 +17,7 @@ Random draws come from the ``key`` given to ``simulate``.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -46,12 +47,17 @@ NO_DISTURBANCE = Disturbance()
 
 # --- Monte-Carlo sampling -------------------------------------------------------------------
 #
-# A ``MonteCarloSpec`` (static, hashable: it is compiled into the sweep's program) says which
-# disturbance and mismatch models are on and from which distribution each is drawn. ``sample_one``
+# A ``MonteCarloSpec`` says which disturbance and mismatch models are on and from which
+# distribution each is drawn. It is a pytree: its structure (which models, counts, names) is
+# static, the distributions' parameters are traced leaves, passed to the compiled program as
+# arguments. That matters beyond recompilation: as constants, XLA folds them with the sampler's
+# own constants (std·√2 of a normal draw) in an order that differed between a one-device and an
+# eight-device program, and the draws then differed in the last bit. ``sample_one``
 # turns one ``jax.random`` key into one sample, the triple (true plant parameters, nominal
 # parameters, ``Disturbance``), all traced pytrees. Every model draws from its own key
-# ``fold_in(key, tag)`` (the tags below never change), so switching one model on or off leaves
-# the draws of the others as they were.
+# ``split(key, len(_TAGS))[tag]`` (the tags below never change; with JAX's partitionable
+# threefry, the default, that key does not depend on the number of tags either), so switching
+# one model on or off leaves the draws of the others as they were.
 
 DISTRIBUTIONS = {
     "constant": ("value",),
@@ -78,7 +84,7 @@ _TAGS = {
     "meas_noise": 9,
     "quantization": 10,
 }
-"""fold_in tags of the models' keys; fixed, so that adding a model changes no other draw."""
+"""Key tags of the models; fixed, so that adding a model changes no other draw."""
 
 PAYLOAD_FIELDS = {"rtz": "M4", "rtz_lagrangian": "M4"}
 """The end-effector mass parameter that a payload adds to, per plant name."""
@@ -88,17 +94,12 @@ MAX_HELD_LEVELS = 20_000
 and n multiply-adds per step)."""
 
 
-def _tuple(x):
-    a = np.asarray(x, dtype=np.float64)
-    return a.tolist() if a.ndim == 0 else tuple(_tuple(v) for v in a)
-
-
-@dataclass(frozen=True)
+@functools.partial(jax.tree_util.register_dataclass, data_fields=["params"], meta_fields=["kind"])
+@dataclass(frozen=True, eq=False)
 class Dist:
-    """A distribution over an array: ``kind`` from ``DISTRIBUTIONS``; ``params`` its parameters.
-
-    Parameters are stored as nested tuples (hashable: the spec is static); each broadcasts to
-    the shape drawn. Built with ``Dist.make``, which validates.
+    """A distribution over an array: ``kind`` from ``DISTRIBUTIONS`` (static), ``params`` its
+    parameters (leaves: NumPy float64 arrays, traced inside a program), each broadcasting to the
+    shape drawn. Built with ``Dist.make``, which validates.
     """
 
     kind: str
@@ -148,7 +149,7 @@ class Dist:
                 raise ValueError(
                     f"uniform.low = {params['low']!r} exceeds high = {params['high']!r}"
                 )
-        return Dist(kind, tuple(_tuple(arrays[k]) for k in names))
+        return Dist(kind, tuple(arrays[k] for k in names))
 
     @staticmethod
     def constant(value) -> Dist:
@@ -168,7 +169,7 @@ class Dist:
 
     def draw(self, key, shape: tuple[int, ...], dtype) -> jnp.ndarray:
         """One draw of ``shape`` (independent entries) in ``dtype``."""
-        p = [jnp.broadcast_to(jnp.asarray(np.asarray(x), dtype), shape) for x in self.params]
+        p = [jnp.broadcast_to(jnp.asarray(x, dtype), shape) for x in self.params]
         if self.kind == "constant":
             return p[0]
         if self.kind == "uniform":
@@ -179,7 +180,10 @@ class Dist:
         return p[0] * jnp.exp(p[1] * z)
 
 
-@dataclass(frozen=True)
+@functools.partial(
+    jax.tree_util.register_dataclass, data_fields=["dist"], meta_fields=["name", "apply"]
+)
+@dataclass(frozen=True, eq=False)
 class Perturbation:
     """A sampled change of one plant parameter: ``apply`` 'scale' (p·x) or 'offset' (p + x)."""
 
@@ -188,9 +192,13 @@ class Perturbation:
     apply: str = "scale"
 
 
-@dataclass(frozen=True)
+_SPEC_META = ("n_dof", "horizon", "payload_field", "periodic_harmonics", "torque_noise_hold")
+_SPEC_META += ("step_count",)
+
+
+@dataclass(frozen=True, eq=False)
 class MonteCarloSpec:
-    """Which models are on and their distributions (static: compiled into the program).
+    """Which models are on and their distributions; a pytree (``_SPEC_META`` static).
 
     n_dof: joints; horizon: simulated time P·T (s), the range of random step times.
     plant / nominal: perturbations of the true plant's / the SMC's nominal parameters (the
@@ -232,6 +240,13 @@ class MonteCarloSpec:
         return int(np.ceil(self.horizon / self.torque_noise_hold - 1e-9))
 
 
+jax.tree_util.register_dataclass(
+    MonteCarloSpec,
+    data_fields=[f for f in MonteCarloSpec.__dataclass_fields__ if f not in _SPEC_META],
+    meta_fields=list(_SPEC_META),
+)
+
+
 class Amplitudes(NamedTuple):
     """Traced multipliers of the sampled effects (scalars; 1 = as sampled, 0 = off).
 
@@ -257,36 +272,39 @@ class StribeckParams(NamedTuple):
     speed: jnp.ndarray  # (n,) Stribeck speed v_st (rad/s or m/s)
 
 
+_PARAM_FUNCS = ("mass_matrix", "coriolis", "gravity", "bias_fn", "mass_diagonal")
+"""``Plant`` fields that take the parameter tuple first (lifted onto ``StribeckParams.base``)."""
+
+
 @functools.cache
 def with_stribeck(plant):
     """The same robot with a Stribeck peak added to its friction; parameters ``StribeckParams``.
 
     f(q̇) = f_base(q̇) + ratio ⊙ F_c ⊙ exp(−(q̇/v_st)²) ⊙ tanh(q̇/v_s), using the base plant's
-    F_c and v_s (so the plant's parameters must have them). Cached: one wrapper per plant, so
-    ``Experiment``s built on it compare equal and share their compilation.
+    F_c and v_s (so the plant's parameters must have them). A plant's own ``acceleration_fn``
+    (which includes its friction) gets the extra term as a torque. Cached: one wrapper per
+    plant, so ``Experiment``s built on it compare equal and share their compilation.
     """
-    from smrlc_jax.plants.base import Plant
+
+    def stribeck(p, qd):
+        peak = p.ratio * p.base.Fc * jnp.exp(-((qd / p.speed) ** 2))
+        return peak * jnp.tanh(qd / p.base.v_s)
 
     def lift(f):
         return lambda p, *args: f(p.base, *args)
 
-    def friction(p, qd):
-        peak = p.ratio * p.base.Fc * jnp.exp(-((qd / p.speed) ** 2))
-        return plant.friction(p.base, qd) + peak * jnp.tanh(qd / p.base.v_s)
-
-    return Plant(
+    kw = {f: lift(getattr(plant, f)) for f in _PARAM_FUNCS if getattr(plant, f, None) is not None}
+    acc = getattr(plant, "acceleration_fn", None)
+    if acc is not None:
+        kw["acceleration_fn"] = lambda p, q, qd, u: acc(p.base, q, qd, u - stribeck(p, qd))
+    return dataclasses.replace(
+        plant,
         name=f"{plant.name}+stribeck",
-        joint_names=plant.joint_names,
-        joint_units=plant.joint_units,
-        mass_matrix=lift(plant.mass_matrix),
-        coriolis=lift(plant.coriolis),
-        gravity=lift(plant.gravity),
-        friction=friction,
+        friction=lambda p, qd: plant.friction(p.base, qd) + stribeck(p, qd),
         default_params=lambda: StribeckParams(
             plant.default_params(), jnp.zeros(plant.n_dof), jnp.ones(plant.n_dof)
         ),
-        forward_kinematics=plant.forward_kinematics,
-        inverse_kinematics=plant.inverse_kinematics,
+        **kw,
     )
 
 
@@ -298,9 +316,10 @@ def plant_for(spec: MonteCarloSpec, plant):
 def _perturb(perturbations, params, key, s, dtype):
     fields = type(params)._fields
     out = params._asdict()
+    keys = jax.random.split(key, len(fields)) if perturbations else None
     for pert in perturbations:
         base = jnp.asarray(out[pert.name], dtype)
-        x = pert.dist.draw(jax.random.fold_in(key, fields.index(pert.name)), base.shape, dtype)
+        x = pert.dist.draw(keys[fields.index(pert.name)], base.shape, dtype)
         if pert.apply == "scale":
             out[pert.name] = base * (1 + s * (x - 1))
         else:
@@ -327,7 +346,8 @@ def sample_one(
     dtype = jnp.dtype(dtype or jnp.asarray(0.0).dtype)
     amp = Amplitudes(*(jnp.asarray(a, dtype) for a in amp))
     n = spec.n_dof
-    k = {name: jax.random.fold_in(key, tag) for name, tag in _TAGS.items()}
+    keys = jax.random.split(key, len(_TAGS))  # one vectorised hash for all the models' keys
+    k = {name: keys[tag] for name, tag in _TAGS.items()}
 
     plant = _perturb(spec.plant, plant_params, k["plant"], amp.mismatch, dtype)
     nominal = _perturb(spec.nominal, nominal_params, k["nominal"], amp.mismatch, dtype)
@@ -386,7 +406,7 @@ def sample_key(key, index):
 
 def simulation_key(sample_key_):
     """The key ``simulate`` gets for its in-loop noise, derived from the sample's key."""
-    return jax.random.fold_in(sample_key_, _TAGS["simulate"])
+    return jax.random.split(sample_key_, len(_TAGS))[_TAGS["simulate"]]
 
 
 def sample(
@@ -407,11 +427,16 @@ def sample(
     nominal_params defaults to base_params.
     """
     nominal_params = base_params if nominal_params is None else nominal_params
-    idx = jnp.arange(start, start + n_samples)
+    idx = start + jnp.arange(n_samples)
     one = lambda i: sample_one(
         spec, sample_key(key, i), base_params, nominal_params, amplitudes, dtype
     )
     return jax.vmap(one)(idx)
+
+
+sample_jit = jax.jit(sample, static_argnums=(2,), static_argnames=("dtype",))
+"""``sample`` compiled once per spec structure, sample count and dtype (the distributions'
+parameters and ``start`` are traced)."""
 
 
 def spec_from_dict(table: dict, *, plant, horizon: float) -> MonteCarloSpec:

@@ -1,6 +1,6 @@
 """Batched Monte-Carlo runs: ``simulate`` vmapped over samples, in chunks, sharded over devices.
 
-One program per (experiment, spec, chunk size, devices): a chunk of sample indices goes in, the
+One program per (experiment, spec structure, chunk size, devices): a chunk of sample indices goes in, the
 per-sample ``Metrics`` and ``diverged`` flags come out. Inside it each device vmaps
 ``simulate`` over its share of the chunk (``shard_map`` over a 1-D mesh ``("samples",)``); each
 sample draws its parameters and disturbance from ``fold_in(key, index)``, so a sample's result
@@ -42,14 +42,19 @@ from smrlc_jax.sim import Experiment, Metrics, simulate
 AXIS = "samples"
 
 PER_DEVICE_CHUNK = {"cpu": 256, "gpu": 16384, "tpu": 16384}
-"""Default samples per device and chunk: where throughput stops growing (benchmarks/RESULTS.md)
-on CPU; on accelerators a start that the memory check below shrinks when it must."""
+"""Default samples per device and chunk (whole groups of ``GROUP``): small enough on the CPU for a
+progress bar and Ctrl-C to answer within seconds; on accelerators a start that the memory check
+of ``make_runner`` shrinks when it must."""
 
-LANES = 16
-"""Per-device batches are padded to a multiple of this. On the CPU, XLA vectorises the batch
-axis (16 float32 lanes with AVX-512), and a batch of 8 rounded differently from one of 16 in the
-last bit (which the sign in the reaching law can amplify); with every per-device batch a multiple
-of 16, a sample's result is the same bits whatever the chunk size or device count (tested)."""
+GROUP = {"cpu": 128, "gpu": 4096, "tpu": 4096}
+"""Samples vmapped together, per platform. A device runs its share of a chunk as a loop over
+groups of exactly this many samples (``lax.map`` of a vmap), so every sample is computed by the
+same compiled group body whatever the chunk size or device count, and its result is the same
+bits (tested). A plain vmap over the whole share is not: XLA vectorises the batch axis by shape
+(16 float32 lanes with AVX-512 on this CPU), and batches of 16 and 48 rounded some lanes
+differently in the last bit, which the sign of the reaching law then amplifies. On the CPU,
+throughput stops growing near 128 samples (benchmarks/RESULTS.md); on an accelerator the group
+is its parallelism and wants to be large."""
 
 MEMORY_FRACTION = 0.5
 """Share of the free memory of a device that one chunk may use."""
@@ -82,19 +87,20 @@ def _one(exp, spec, gains, amplitudes, plant_params, nominal_params, key, index)
     return res.metrics, res.diverged
 
 
-def _program(exp, spec, mesh, gains, amplitudes, plant_params, nominal_params, key, indices):
-    def local(gains, amplitudes, plant_params, nominal_params, key, indices):
+def _program(exp, mesh, group, spec, gains, amplitudes, plant_params, nominal_params, key, indices):
+    def local(spec, gains, amplitudes, plant_params, nominal_params, key, indices):
         one = lambda i: _one(exp, spec, gains, amplitudes, plant_params, nominal_params, key, i)
-        return jax.vmap(one)(indices)
+        out = jax.lax.map(jax.vmap(one), indices.reshape(-1, group))
+        return jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), out)
 
     rep = P()
     return jax.shard_map(
         local,
         mesh=mesh,
-        in_specs=(rep, rep, rep, rep, rep, P(AXIS)),
+        in_specs=(rep, rep, rep, rep, rep, rep, P(AXIS)),
         out_specs=P(AXIS),
         check_vma=False,
-    )(gains, amplitudes, plant_params, nominal_params, key, indices)
+    )(spec, gains, amplitudes, plant_params, nominal_params, key, indices)
 
 
 _program_jit = jax.jit(_program, static_argnums=(0, 1, 2))
@@ -129,9 +135,10 @@ def free_memory_bytes(device) -> int | None:
 class Runner:
     """The compiled chunk program for one experiment, spec, chunk size and device set.
 
-    ``chunk`` is rounded up to a multiple of ``LANES`` × the device count (the padding samples
-    are computed and dropped). ``compile_s`` is the compile time (0 when the program was already compiled in this
-    process); ``bytes_per_chunk`` XLA's estimate of device memory per chunk (None if unknown).
+    ``chunk`` is rounded up to a multiple of ``group`` (default ``GROUP`` of the platform) ×
+    the device count; the padding samples are computed and dropped. ``compile_s`` is the compile time (≈ 0 when this process has
+    compiled the same program before); ``bytes_per_chunk`` is XLA's estimate of the device
+    memory one chunk needs (None if unknown).
     """
 
     def __init__(
@@ -142,19 +149,22 @@ class Runner:
         *,
         chunk: int,
         devices=None,
+        group: int | None = None,
     ):
         self.exp = run_experiment(exp, spec)
-        self.spec = spec
+        self.spec = _as_arrays(spec, self.exp.dtype)
         self.mesh = mesh_for(devices)
         self.n_devices = self.mesh.devices.size
-        unit = LANES * self.n_devices
+        self.group = group or default_group(self.mesh.devices.flat[0])
+        unit = self.group * self.n_devices
         self.chunk = -(-chunk // unit) * unit
         self._sharding = NamedSharding(self.mesh, P(AXIS))
         idx = jax.ShapeDtypeStruct((self.chunk,), jnp.int32, sharding=self._sharding)
-        cache_key = (self.exp, spec, self.mesh, self.chunk, _signature(example_args))
+        args = (self.spec, *example_args)
+        cache_key = (self.exp, self.mesh, self.group, self.chunk, _signature(args))
         t0 = time.perf_counter()
         if cache_key not in _COMPILED:
-            lowered = _program_jit.lower(self.exp, spec, self.mesh, *example_args, idx)
+            lowered = _program_jit.lower(self.exp, self.mesh, self.group, *args, idx)
             _COMPILED[cache_key] = lowered.compile()
         self.compile_s = time.perf_counter() - t0
         self._compiled = _COMPILED[cache_key]
@@ -168,9 +178,8 @@ class Runner:
             raise ValueError(f"{m} indices for a chunk of {self.chunk}")
         padded = np.concatenate([indices, np.full(self.chunk - m, indices[-1])]).astype(np.int32)
         idx = jax.device_put(padded, self._sharding)
-        metrics, diverged = self._compiled(
-            gains, amplitudes, plant_params, nominal_params, key, idx
-        )
+        args = (self.spec, gains, amplitudes, plant_params, nominal_params, key, idx)
+        metrics, diverged = self._compiled(*args)
         metrics, diverged = jax.device_get((metrics, diverged))
         metrics = Metrics(*(np.asarray(x)[:m] for x in metrics))
         return Batch(metrics, np.asarray(diverged)[:m], indices)
@@ -187,11 +196,16 @@ def _memory(compiled) -> int | None:
     return int(sum(getattr(mem, a, 0) or 0 for a in parts))
 
 
+def default_group(device) -> int:
+    """``GROUP`` of the device's platform."""
+    return GROUP.get(device.platform, GROUP["gpu"])
+
+
 def default_chunk(n_samples: int, devices=None) -> int:
     """Samples per chunk when none is given: ``PER_DEVICE_CHUNK`` per device, at most n_samples
-    (rounded up to the device count); ``make_runner`` shrinks it further to fit memory."""
+    (then rounded up to whole groups per device); ``make_runner`` shrinks it to fit memory."""
     devs = jax.devices() if devices is None else list(devices)
-    per = PER_DEVICE_CHUNK.get(devs[0].platform, PER_DEVICE_CHUNK["cpu"])
+    per = PER_DEVICE_CHUNK.get(devs[0].platform, PER_DEVICE_CHUNK["gpu"])
     return max(1, min(n_samples, per * len(devs)))
 
 
@@ -206,10 +220,13 @@ def make_runner(
     chunk: int | None = None,
     seed: int = 0,
     devices=None,
+    group: int | None = None,
 ) -> Runner:
     """Compile the chunk program. chunk: samples per chunk, or None to derive it from
     ``default_chunk`` and the free device memory (XLA's own estimate of the compiled program's
-    memory, shrunk to ``MEMORY_FRACTION`` of the free memory when above it)."""
+    memory, shrunk to ``MEMORY_FRACTION`` of the free memory when above it). group: samples
+    vmapped together (default ``GROUP``); results do not depend on chunk, but they do on group
+    (in the last bits), so compare runs made with the same group."""
     if n_samples < 1:
         raise ValueError(f"n_samples = {n_samples}; give at least 1 sample")
     if chunk is not None and not 1 <= chunk <= n_samples:
@@ -217,17 +234,16 @@ def make_runner(
     args = (gains, Amplitudes(), plant_params, nominal_params, jax.random.key(seed))
     args = _as_arrays(args, exp.dtype)
     given = chunk is not None
-    runner = Runner(
-        exp, spec, args, chunk=chunk or default_chunk(n_samples, devices), devices=devices
-    )
+    chunk_ = chunk or default_chunk(n_samples, devices)
+    runner = Runner(exp, spec, args, chunk=chunk_, devices=devices, group=group)
     if given or runner.bytes_per_chunk is None:
         return runner
     free = free_memory_bytes(runner.mesh.devices.flat[0])
     budget = None if free is None else MEMORY_FRACTION * free * runner.n_devices
     if budget is not None and runner.bytes_per_chunk > budget:
-        unit = LANES * runner.n_devices
+        unit = runner.group * runner.n_devices
         fit = int(runner.chunk * budget / runner.bytes_per_chunk) // unit * unit
-        runner = Runner(exp, spec, args, chunk=max(unit, fit), devices=devices)
+        runner = Runner(exp, spec, args, chunk=max(unit, fit), devices=devices, group=group)
     return runner
 
 
@@ -289,6 +305,7 @@ def run_batch(
     chunk: int | None = None,
     amplitudes: Amplitudes | None = None,
     devices=None,
+    group: int | None = None,
     on_chunk: Callable[[int, int, Batch], None] | None = None,
 ) -> Batch:
     """Monte-Carlo batch: samples 0..n_samples−1 of ``spec`` around the given parameters.
@@ -301,7 +318,7 @@ def run_batch(
     """
     runner = make_runner(
         exp, spec, gains, plant_params, nominal_params,
-        n_samples=n_samples, chunk=chunk, seed=seed, devices=devices,
+        n_samples=n_samples, chunk=chunk, seed=seed, devices=devices, group=group,
     )  # fmt: skip
     n_chunks = len(chunk_bounds(n_samples, runner.chunk))
     out = []

@@ -3,10 +3,16 @@
     M(q) q̈ + C(q, q̇) q̇ + G(q) + f(q̇) = gear ⊙ u        (Eq. 1)
 
 ``make_mjx_plant(path_or_xml)`` compiles the model once with MuJoCo's C compiler and returns a
-``Plant`` whose functions run MJX stages on it: M(q) from ``fwd_position`` and ``full_m``, the bias
-C q̇ + G from ``fwd_velocity`` (recursive Newton-Euler), q̈ from ``mjx.forward``. Integration is the
-project's own zero-order hold (``plants/integrate.py``): the model's timestep and integrator are
-not used, so ``simulate``, ``run_batch`` and the tuning code need no special case.
+``Plant`` whose functions run MJX's smooth-dynamics stages on it: M(q) by the composite rigid body
+algorithm (``kinematics``, ``com_pos``, ``crb``, ``full_m``), the bias C q̇ + G by recursive
+Newton-Euler (``com_vel``, ``rne``), the damping (``passive``) and the actuator forces
+(``transmission``, ``fwd_actuation``). q̈ solves M q̈ = Σ forces with the project's unrolled Cholesky
+(``base.solve_spd``): that is what ``mjx.forward`` computes for a model without constraints, minus
+the stages whose results are unused (sensors, cameras, collision) and with a solve that XLA fuses
+into the step instead of a LAPACK call per substep; models with constraints (``allow_constraints``)
+go through ``mjx.forward`` and its solver. Integration is the project's own zero-order hold
+(``plants/integrate.py``), not the model's timestep and integrator, so ``simulate``, ``run_batch``
+and the tuning code need no special case.
 
 What a user may sweep or differentiate lives in ``MJXParams`` (a traced pytree; its defaults are
 read from the model), written into the MJX model on every call rather than baked into it: link
@@ -55,7 +61,7 @@ import mujoco
 import numpy as np
 
 from smrlc_jax.plants import planar2, rtz
-from smrlc_jax.plants.base import Plant, christoffel_coriolis, viscous_coulomb
+from smrlc_jax.plants.base import Plant, christoffel_coriolis, solve_spd, viscous_coulomb
 
 # mujoco.mjx prints a line on import when the optional Warp backend is absent; we use only the
 # JAX implementation, so that line is noise on a CLI's stdout.
@@ -208,7 +214,8 @@ def _build(text, where, kinematics, end_effector, allow_constraints, name) -> Pl
         msg = " ".join(str(err).split())
         raise MJCFError(f"{label} is not a valid MuJoCo model: {msg}") from None
     info = _inspect(m, label, where, text, kinematics, end_effector, allow_constraints)
-    plant = _plant(m, info, name or f"mjx:{_name(m, mujoco.mjtObj.mjOBJ_MODEL, 0) or 'model'}")
+    model_name = bytes(m.names).split(b"\0")[0].decode() or "model"  # <mujoco model="...">
+    plant = _plant(m, info, name or f"mjx:{model_name}")
     _DESCRIPTIONS[plant] = info
     return plant
 
@@ -319,7 +326,9 @@ def _inspect(m, label, where, text, kinematics, end_effector, allow_constraints)
             f'<numeric name="{COULOMB_NUMERIC}"> has {numerics[COULOMB_NUMERIC].size} values; '
             f"give one per joint ({m.njnt}: {jnames})"
         )
-    if VS_NUMERIC in numerics and (numerics[VS_NUMERIC].shape != (1,) or numerics[VS_NUMERIC][0] <= 0):
+    if VS_NUMERIC in numerics and (
+        numerics[VS_NUMERIC].shape != (1,) or numerics[VS_NUMERIC][0] <= 0
+    ):
         fail(f'<numeric name="{VS_NUMERIC}"> must be one speed > 0 (rad/s or m/s)')
 
     if kinematics is None:
@@ -430,17 +439,27 @@ def _plant(m: mujoco.MjModel, info: MJXModel, name: str) -> Plant:
 
     def position_stage(p, q):
         mx, dx = model_with(p, q.dtype)
-        return mx, mjx.fwd_position(mx, dx.replace(qpos=q))
+        d = dx.replace(qpos=q)
+        for stage in (mjx.kinematics, mjx.com_pos, mjx.crb, mjx.transmission):
+            d = stage(mx, d)
+        return mx, d
+
+    def velocity_stage(mx, d, qd):
+        d = d.replace(qvel=qd)
+        for stage in (mjx.com_vel, mjx.passive, mjx.rne):
+            d = stage(mx, d)
+        return d
 
     def mass_matrix(p, q):
-        """M(q) (n, n) from MJX's composite rigid body algorithm (armature included)."""
+        """M(q) (n, n): MJX's composite rigid body algorithm, armature included."""
         mx, d = position_stage(p, q)
+        # MJX makes some intermediates in the default float type (float64 under x64): cast back.
         return mjx.full_m(mx, d).astype(q.dtype)
 
     def bias(p, q, qd):
         """C(q, q̇) q̇ + G(q) (n,): MJX's recursive Newton-Euler (``qfrc_bias``)."""
         mx, d = position_stage(p, q)
-        return mjx.fwd_velocity(mx, d.replace(qvel=qd)).qfrc_bias.astype(q.dtype)
+        return velocity_stage(mx, d, qd).qfrc_bias.astype(q.dtype)
 
     def gravity(p, q):
         return bias(p, q, jnp.zeros_like(q))
@@ -449,12 +468,17 @@ def _plant(m: mujoco.MjModel, info: MJXModel, name: str) -> Plant:
         return viscous_coulomb(p.b, p.Fc, p.v_s, qd)
 
     def acceleration(p, q, qd, u):
-        """q̈ (n,) from ``mjx.forward``: ctrl = u per actuator, −F_c tanh(q̇/v_s) applied."""
-        mx, dx = model_with(p, q.dtype)
+        """q̈ (n,) = M⁻¹(gear ⊙ u − C q̇ − G − b ⊙ q̇ − F_c ⊙ tanh(q̇/v_s)) from MJX's stages."""
         coulomb = jnp.asarray(p.Fc, q.dtype) * jnp.tanh(qd / jnp.asarray(p.v_s, q.dtype))
-        d = dx.replace(qpos=q, qvel=qd, ctrl=u[joint_of_act], qfrc_applied=-coulomb)
-        # MJX makes some intermediates in the default float type (float64 under x64): cast back.
-        return mjx.forward(mx, d).qacc.astype(q.dtype)
+        ctrl = u[joint_of_act]
+        if info.has_constraints:
+            mx, dx = model_with(p, q.dtype)
+            d = dx.replace(qpos=q, qvel=qd, ctrl=ctrl, qfrc_applied=-coulomb)
+            return mjx.forward(mx, d).qacc.astype(q.dtype)
+        mx, d = position_stage(p, q)
+        d = mjx.fwd_actuation(mx, velocity_stage(mx, d, qd).replace(ctrl=ctrl))
+        force = d.qfrc_actuator + d.qfrc_passive - d.qfrc_bias - coulomb
+        return solve_spd(mjx.full_m(mx, d), force).astype(q.dtype)
 
     fk, ik = None, None
     if info.kinematics is not None:

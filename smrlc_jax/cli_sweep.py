@@ -1,0 +1,339 @@
+"""``smrlc sweep``: a Monte-Carlo robustness sweep from a sweep config (``data/sweeps/``).
+
+Writes into ``--out`` (default ``results/sweep/<name>``):
+
+- ``samples.npz``: per-sample metrics, (*grid shape, samples, periods[, joints]) arrays, the
+  ``diverged`` flags, the grid axes (``grid/<axis>``) and the sampled parameters
+  (``plant/<name>``, ``nominal/<name>``, ``disturbance/<field>``). A compressed npz: one file
+  of named arrays that NumPy alone reads (``np.load``), zlib-compressed because most of it is
+  repetitive (parameters that a sweep leaves constant, zero offsets, flags), while float32
+  metrics themselves shrink little.
+- ``summary.json``: samples, diverged, per-grid-point per-period statistics (mean, 5/50/95
+  percentiles, max, each with n and diverged), the bound where ``[bound]`` is given; timings,
+  host and versions only under ``provenance``, so two runs of one seed agree outside it.
+- ``fan_chart.png``, ``histogram.png`` (of the grid point nearest the configured experiment)
+  and ``heatmap.png`` (when the grid has two axes).
+
+Finished chunks are kept in ``<out>/partial/`` while the sweep runs; after Ctrl-C, ``--resume``
+continues from them.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import re
+import shlex
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+PARTIAL = "partial"
+STATE = "state.json"
+_CHUNK_FILE = re.compile(r"^p(\d{4})_c(\d{5})\.npz$")
+
+
+def add_arguments(p) -> None:
+    p.add_argument(
+        "--config", required=True, help="sweep TOML (e.g. data/sweeps/rtz_circle_mc.toml)"
+    )
+    p.add_argument("--samples", type=int, help="samples per grid point (overrides [sweep].samples)")
+    p.add_argument("--seed", type=int, help="random seed (overrides [sweep].seed)")
+    p.add_argument("--chunk", type=int, help="samples per compiled call (default: from memory)")
+    p.add_argument("--out", help="output folder (default results/sweep/<name>)")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out")
+    p.add_argument("--force", action="store_true", help="replace existing results in --out")
+    p.add_argument("--no-plots", action="store_true", help="skip the figures")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--cpu-devices",
+        type=int,
+        help="split the CPU into this many devices (default: one per core; "
+        "ignored on GPU; the results do not depend on it)",
+    )
+
+
+def _use_cpu_cores(n: int | None) -> None:
+    """Expose the host's cores as CPU devices so the sample axis is sharded over them."""
+    import jax
+
+    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+        return
+    if n is None:
+        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    try:
+        jax.config.update("jax_num_cpu_devices", max(1, int(n or 1)))
+    except RuntimeError:
+        pass  # the backend is already up (an embedding program chose its devices)
+
+
+def _save_npz(path: Path, arrays: dict) -> None:
+    from smrlc_jax.results import write_atomic
+
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    write_atomic(path, buf.getvalue())
+
+
+def _batch_arrays(batch) -> dict:
+    return {**batch.metrics._asdict(), "diverged": batch.diverged, "index": batch.index}
+
+
+def _load_batch(path: Path):
+    from smrlc_jax.montecarlo import Batch
+    from smrlc_jax.sim import Metrics
+
+    with np.load(path) as z:
+        return Batch(Metrics(*(z[k] for k in Metrics._fields)), z["diverged"], z["index"])
+
+
+def _resume_command(args, out: Path) -> str:
+    parts = ["smrlc", "sweep", "--config", args.config, "--out", str(out)]
+    for flag in ("samples", "seed", "chunk"):
+        v = getattr(args, flag)
+        if v is not None:
+            parts += [f"--{flag}", str(v)]
+    return shlex.join(parts + ["--resume"])
+
+
+def _prepare_out(args, cfg, out: Path) -> dict | None:
+    """Check the output folder; return the saved state when resuming."""
+    import json
+
+    from smrlc_jax.config import ConfigError
+    from smrlc_jax.results import OutputExistsError, check_writable
+
+    state_path = out / PARTIAL / STATE
+    if args.resume:
+        if not state_path.is_file():
+            raise ConfigError(f"--resume: nothing to resume in {str(out)!r} (no {PARTIAL}/{STATE})")
+        state = json.loads(state_path.read_text())
+        if state.get("fingerprint") != cfg.fingerprint():
+            raise ConfigError(
+                f"--resume: the partial results in {str(out)!r} come from another config, "
+                "sample count or seed; give the same ones, or a new --out (or --force)"
+            )
+        return state
+    if state_path.is_file() and not args.force:
+        raise OutputExistsError(
+            f"{str(out)!r} holds an interrupted sweep; continue it with --resume, "
+            "or pass --force to start again"
+        )
+    check_writable(out, force=args.force, is_dir=True)
+    _clear_partial(out)
+    return None
+
+
+def _clear_partial(out: Path) -> None:
+    part = out / PARTIAL
+    if not part.is_dir():
+        return
+    for f in part.iterdir():
+        if _CHUNK_FILE.match(f.name) or f.name == STATE:
+            f.unlink()
+    if not any(part.iterdir()):
+        part.rmdir()
+
+
+class _Progress:
+    """tqdm when available, else one line per chunk on stderr."""
+
+    def __init__(self, total: int, initial: int, quiet: bool):
+        self.total, self.n, self.quiet = total, initial, quiet
+        self.bar = None
+        if quiet:
+            return
+        try:
+            from tqdm import tqdm
+        except ImportError:
+            return
+        self.bar = tqdm(
+            total=total, initial=initial, unit="chunk", file=sys.stderr, dynamic_ncols=True
+        )
+
+    def update(self, samples_per_s: float) -> None:
+        self.n += 1
+        if self.bar is not None:
+            self.bar.set_postfix_str(f"{samples_per_s:.3g} samples/s", refresh=False)
+            self.bar.update(1)
+        elif not self.quiet:
+            print(f"chunk {self.n}/{self.total}  {samples_per_s:.3g} samples/s", file=sys.stderr)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def run(args) -> int:
+    _use_cpu_cores(args.cpu_devices)
+    import jax
+
+    from smrlc_jax import montecarlo, sweep
+    from smrlc_jax.config import ConfigError
+    from smrlc_jax.results import provenance, write_json
+
+    if args.cpu_devices is not None and args.cpu_devices < 1:
+        raise ConfigError(f"--cpu-devices = {args.cpu_devices} must be ≥ 1")
+    cfg = sweep.load(args.config, samples=args.samples, seed=args.seed, chunk=args.chunk)
+    if cfg.base.experiment.dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+    out = Path(args.out or f"results/sweep/{cfg.name}")
+    state = _prepare_out(args, cfg, out)
+    if state is not None and args.chunk is None and state.get("chunk_requested") is not None:
+        cfg = sweep.load(
+            args.config, samples=args.samples, seed=args.seed, chunk=state["chunk_requested"]
+        )
+
+    exp = cfg.base.experiment
+    print(
+        f"{cfg.name}: {cfg.samples} samples × {len(cfg.points())} grid point(s) of "
+        f"{exp.controller} on {exp.plant.name}, {exp.periods} periods of {exp.T} s "
+        f"at dt = {exp.dt} s ({exp.dtype})"
+    )
+    t0 = time.perf_counter()
+    runner = sweep.make_runner(cfg)
+    compile_s = time.perf_counter() - t0
+    dev = runner.mesh.devices.flat[0]
+    print(
+        f"compiled in {compile_s:.1f} s; {runner.n_devices} {dev.platform} device(s), "
+        f"chunk {runner.chunk} samples"
+        + (f" (XLA: {_size(runner.bytes_per_chunk)} per chunk)" if runner.bytes_per_chunk else "")
+    )
+    if state is not None and state.get("chunk") != runner.chunk:
+        raise ConfigError(
+            f"--resume: the partial results used chunks of {state.get('chunk')} samples, this run "
+            f"{runner.chunk} (another device count?); resume on the same devices or use --force"
+        )
+    part = out / PARTIAL
+    n_chunks = sweep.n_chunks(cfg, runner)
+    total = n_chunks * len(cfg.points())
+    write_json(
+        part / STATE,
+        {"fingerprint": cfg.fingerprint(), "chunk": runner.chunk, "chunk_requested": cfg.chunk},
+    )
+    chunk_file = lambda p, c: part / f"p{p:04d}_c{c:05d}.npz"
+    resumed = sum(
+        chunk_file(p, c).is_file() for p in range(len(cfg.points())) for c in range(n_chunks)
+    )
+    if resumed:
+        print(f"resuming: {resumed} of {total} chunks already done")
+    done = lambda p, c: _load_batch(chunk_file(p, c)) if chunk_file(p, c).is_file() else None
+    progress = _Progress(total, resumed, args.quiet)
+    timing = {"samples": 0, "run_s": 0.0, "t": time.perf_counter()}
+
+    def on_chunk(p, c, batch):
+        _save_npz(chunk_file(p, c), _batch_arrays(batch))
+        now = time.perf_counter()
+        timing["run_s"] += now - timing["t"]
+        timing["t"] = now
+        timing["samples"] += batch.index.size
+        progress.update(timing["samples"] / max(timing["run_s"], 1e-9))
+
+    try:
+        batches = sweep.run(cfg, runner, done=done, on_chunk=on_chunk)
+    except KeyboardInterrupt:
+        progress.close()
+        kept = sum(
+            chunk_file(p, c).is_file() for p in range(len(cfg.points())) for c in range(n_chunks)
+        )
+        print(
+            f"\ninterrupted: {kept} of {total} chunks done, kept in {part}/\n"
+            f"resume with: {_resume_command(args, out)}",
+            file=sys.stderr,
+        )
+        return 130
+    progress.close()
+
+    summary = sweep.summarize(cfg, batches)
+    steps = exp.periods * exp.steps_per_period
+    run_s = timing["run_s"]
+    summary["provenance"] = provenance(seed=cfg.seed) | {
+        "compile_s": compile_s,
+        "run_s": run_s,
+        "samples_computed": timing["samples"],
+        "chunks_resumed": resumed,
+        "samples_per_s": timing["samples"] / run_s if run_s > 0 else None,
+        "rollout_steps_per_s": timing["samples"] * steps / run_s if run_s > 0 else None,
+        "chunk": runner.chunk,
+        "devices": runner.n_devices,
+        "group": runner.group,
+    }
+    _save_npz(out / "samples.npz", _samples_arrays(cfg, batches))
+    write_json(out / "summary.json", summary)
+    if not args.no_plots:
+        _plots(cfg, summary, batches, out)
+    _clear_partial(out)
+    print(_table(summary))
+    print(f"wrote {out}/ (summary.json, samples.npz{'' if args.no_plots else ', figures'})")
+    return 0
+
+
+def _size(n: int) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.0f} {unit}"
+        n /= 1024
+    return f"{n:.0f} GiB"
+
+
+def _samples_arrays(cfg, batches) -> dict:
+    from smrlc_jax import sweep
+
+    shape = cfg.grid_shape
+    first = batches[0]
+    arrays = {}
+    for k, v in _batch_arrays(first).items():
+        if k == "index":
+            arrays["index"] = v
+            continue
+        stacked = np.stack([_batch_arrays(b)[k] for b in batches])
+        arrays[k] = stacked.reshape(shape + stacked.shape[1:])
+    for a in cfg.axes:
+        arrays[f"grid/{a.name}"] = np.asarray(a.values)
+    arrays.update(sweep.sampled_parameters(cfg))
+    return arrays
+
+
+def _plots(cfg, summary, batches, out: Path) -> None:
+    from smrlc_jax import plots_sweep, sweep
+
+    r = sweep.reference_point(cfg)
+    point = summary["points"][r]
+    where = ", ".join(f"{k} = {v:g}" for k, v in point["scales"].items()) or "as configured"
+    title = f"{cfg.name} ({where})"
+    fig = plots_sweep.fan_chart(
+        point, joint_names=summary["joint_names"], joint_units=summary["joint_units"], title=title
+    )
+    plots_sweep.save(fig, out / "fan_chart.png")
+    b = batches[r]
+    keep = ~b.diverged
+    ee = (
+        1e3 * np.asarray(b.metrics.ee_max_error, np.float64)[keep, -1]
+        if "ee_max_error_mm" in point
+        else None
+    )
+    norm = sweep.joint_error_norm(b)[keep, -1]
+    fig = plots_sweep.histogram(
+        ee, norm, n_diverged=int(b.diverged.sum()), bound=point["bound"], title=title
+    )
+    plots_sweep.save(fig, out / "histogram.png")
+    fig = plots_sweep.heatmap(summary)
+    if fig is not None:
+        plots_sweep.save(fig, out / "heatmap.png")
+
+
+def _table(summary: dict) -> str:
+    key = "ee_max_error_mm" if "ee_max_error_mm" in summary["points"][0] else "joint_error_norm"
+    unit = "mm" if key == "ee_max_error_mm" else "(rad, m)"
+    head = f"{'grid point':>36}  {'diverged':>9}  last period {key} {unit}: p50 / p95 / max"
+    lines = [head]
+    for p in summary["points"]:
+        name = ", ".join(f"{k}={v:g}" for k, v in p["scales"].items()) or "as configured"
+        st = p[key]
+        vals = "all diverged" if st["p50"] is None else " / ".join(
+            f"{st[s][-1]:.4g}" for s in ("p50", "p95", "max")
+        )  # fmt: skip
+        lines.append(f"{name:>36}  {p['diverged']:>4}/{p['samples']:<4}  {vals}")
+    return "\n".join(lines)

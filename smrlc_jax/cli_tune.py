@@ -1,0 +1,795 @@
+"""``smrlc tune``: tune gains by gradient descent from a tuning config (``tuning/configs/``).
+
+    smrlc tune --config tuning/configs/rtz_circle_sim.toml [--steps N] [--out DIR] [--force]
+               [--no-baseline] [--quiet]
+
+The tuning config's ``[tune]`` table and its sub-tables are described in ``tuning/README.md``;
+every key is validated here (``load_setup``) and a bad one exits with status 2 and a message
+naming it. Writes into ``--out`` (default ``results/tune/<name>``), never over existing files
+without ``--force``:
+
+- ``history.json``: a list with one entry per optimiser step (``loss``, ``grad_norm``,
+  ``gains``, ``delta_train``, the loss's terms, ``accepted``, ``learning_rate``, ``wall_s``);
+- ``tuned.toml``: the complete experiment config with the tuned gains (``smrlc simulate
+  --config`` and ``smrlc bound --config`` accept it as it is);
+- ``summary.json``: before / after (initial, tuned, random search) on the training and the
+  held-out batch with the user's law, the bound before and after, wall times, the gradient cost
+  as a multiple of a forward pass, the random-search comparison, provenance;
+- ``random_search.json``: the baseline's candidates (when run);
+- ``loss.png``, ``gains.png``, ``per_period.png`` (and ``random_search.png``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from smrlc_jax.config import ConfigError
+
+OUT_ROOT = "results/tune"
+OUTPUTS = (
+    "history.json",
+    "tuned.toml",
+    "summary.json",
+    "random_search.json",
+    "loss.png",
+    "gains.png",
+    "per_period.png",
+    "random_search.png",
+)
+
+TABLES = {
+    "tune": {
+        "experiment", "name", "loss", "steps", "train_periods", "gains", "simulated", "bound",
+        "mix", "batch", "surrogate", "optimizer", "baseline",
+    },
+    "tune.gains": {"free", "transform", "box"},
+    "tune.simulated": {
+        "error", "last_periods", "reduce", "alpha", "joint_weights", "unit", "torque_rms",
+        "chattering", "saturation", "torque_ref", "torque_limit",
+    },
+    "tune.bound": {
+        "source", "L0", "L1", "L2", "lambda_max_M", "sigma_s", "unit", "infeasible_value",
+        "infeasible_slope",
+    },
+    "tune.mix": {"simulated", "bound"},
+    "tune.batch": {"train", "heldout", "seed", "montecarlo"},
+    "tune.surrogate": {"kind", "delta_start", "delta_end", "schedule", "anneal"},
+    "tune.optimizer": {
+        "name", "learning_rate", "options", "schedule", "final_fraction", "warmup_steps",
+        "clip_norm", "patience", "min_delta", "backoff", "max_backoffs",
+    },
+    "tune.baseline": {"random_search", "budget", "radius", "seed"},
+}  # fmt: skip
+"""Allowed keys per table (sub-tables are listed in their parent)."""
+
+SUBTABLES = ("gains", "simulated", "bound", "mix", "batch", "surrogate", "optimizer", "baseline")
+BOUND_SOURCES = ("given", "fit")
+LABELS = {"before": "before", "after": "tuned", "random_search": "random search"}
+BUDGETS = ("compute", "evaluations")
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--config", required=True, help="tuning TOML (e.g. tuning/configs/*.toml)")
+    p.add_argument("--steps", type=int, help="optimiser budget: steps (overrides [tune].steps)")
+    p.add_argument("--out", help=f"output folder (default {OUT_ROOT}/<name>)")
+    p.add_argument("--force", action="store_true", help="replace results already in the folder")
+    p.add_argument(
+        "--no-baseline", action="store_true", help="skip the random-search baseline (faster)"
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+# --- the tuning config -----------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Setup:
+    """A validated tuning config (host-side values; ``build`` turns it into a ``Problem``)."""
+
+    path: Path
+    name: str
+    cfg: object  # config.Config of the experiment
+    experiment_path: Path
+    free: tuple
+    transform: str
+    boxes: dict
+    loss: object  # tune.Loss
+    bound_source: str
+    bound_fit: dict | None
+    surrogate: object  # tune.Surrogate
+    optimizer: object  # tune.OptimizerSpec
+    steps: int
+    train_periods: int | None
+    spec: object  # MonteCarloSpec | None
+    n_train: int
+    n_heldout: int
+    seed: int
+    baseline: bool
+    budget: str
+    radius: float
+    baseline_seed: int
+    raw: dict
+
+
+def _sub(table: dict, key: str, where: str) -> dict:
+    sub = table.get(key, {})
+    if not isinstance(sub, dict):
+        raise ConfigError(f"[{where}.{key}] must be a table")
+    return sub
+
+
+def _keys(table: dict, where: str) -> None:
+    unknown = sorted(set(table) - TABLES[where])
+    if unknown:
+        raise ConfigError(
+            f"unknown key(s) {', '.join(f'[{where}].{k}' for k in unknown)}; "
+            f"allowed in [{where}]: {sorted(TABLES[where])}"
+        )
+
+
+def _num(where, value, *, positive=False, nonneg=False, integer=False, allow_inf=False):
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(f"{where} = {value!r} must be a number")
+    if integer and not float(value).is_integer():
+        raise ConfigError(f"{where} = {value!r} must be a whole number")
+    if math.isnan(value) or (math.isinf(value) and not allow_inf):
+        raise ConfigError(f"{where} = {value!r} must be finite")
+    if positive and value <= 0:
+        raise ConfigError(f"{where} = {value!r} must be > 0")
+    if nonneg and value < 0:
+        raise ConfigError(f"{where} = {value!r} must be ≥ 0")
+    return int(value) if integer else float(value)
+
+
+def _choice(where, value, allowed):
+    if value not in allowed:
+        raise ConfigError(f"{where} = {value!r}; allowed: {list(allowed)}")
+    return value
+
+
+def _per_joint(where, value, n, *, positive=True):
+    vals = value if isinstance(value, list) else [value]
+    out = [_num(where, v, positive=positive) for v in vals]
+    if isinstance(value, list) and len(out) != n:
+        raise ConfigError(f"{where} has {len(out)} entries; give {n} (one per joint) or a scalar")
+    return tuple(out * n if len(out) == 1 else out)
+
+
+def _opt(table, key, where, default, **kw):
+    return _num(f"[{where}].{key}", table[key], **kw) if key in table else default
+
+
+def read_setup(path, steps: int | None = None) -> Setup:
+    """Read and validate a tuning TOML; ``steps`` overrides ``[tune].steps``."""
+    from smrlc_jax import config
+
+    path = Path(path)
+    raw = config.read_toml(path)
+    return setup_from_dict(raw, base_dir=path.parent, name=path.stem, steps=steps, path=path)
+
+
+def setup_from_dict(raw: dict, *, base_dir, name: str, steps=None, path=None) -> Setup:
+    """Validate a tuning config dict (as read from TOML); every error is a ``ConfigError``."""
+    from smrlc_jax import config, tune
+    from smrlc_jax.disturbance import spec_from_dict
+
+    extra = sorted(set(raw) - {"tune"})
+    if extra:
+        raise ConfigError(f"unknown table(s) {extra}; a tuning config has one table [tune]")
+    t = raw.get("tune")
+    if not isinstance(t, dict):
+        raise ConfigError("a tuning config needs a [tune] table (see tuning/README.md)")
+    _keys(t, "tune")
+    subs = {k: _sub(t, k, "tune") for k in SUBTABLES}
+    for k, table in subs.items():
+        _keys(table, f"tune.{k}")
+
+    if "experiment" not in t or not isinstance(t["experiment"], str):
+        raise ConfigError(
+            "[tune].experiment: give the path of an experiment TOML, relative to this file"
+        )
+    exp_path = (Path(base_dir) / t["experiment"]).resolve()
+    if not exp_path.is_file():
+        raise ConfigError(f"[tune].experiment = {t['experiment']!r}: no file {str(exp_path)!r}")
+    try:
+        cfg = config.load(exp_path)
+    except ConfigError as err:
+        raise ConfigError(f"[tune].experiment ({exp_path.name}): {err}") from None
+    exp = cfg.experiment
+    n = exp.plant.n_dof
+    run_name = t.get("name", name)
+    if not isinstance(run_name, str) or not run_name or "/" in run_name:
+        raise ConfigError(f"[tune].name = {run_name!r} must be a non-empty name without '/'")
+    kind = _choice("[tune].loss", t.get("loss", "simulated"), tune.LOSS_KINDS)
+    n_steps = steps if steps is not None else t.get("steps", 50)
+    if isinstance(n_steps, bool) or not isinstance(n_steps, int):
+        raise ConfigError(f"[tune].steps = {n_steps!r} must be a whole number ≥ 1")
+    if n_steps < 1:
+        src = "--steps" if steps is not None else "[tune].steps"
+        raise ConfigError(f"{src} = {n_steps}: zero budget; give at least 1 optimiser step")
+    train_periods = None
+    if "train_periods" in t:
+        train_periods = _num(
+            "[tune].train_periods", t["train_periods"], positive=True, integer=True
+        )
+        if train_periods > exp.periods:
+            raise ConfigError(
+                f"[tune].train_periods = {train_periods} exceeds the experiment's "
+                f"{exp.periods} periods"
+            )
+
+    g = subs["gains"]
+    free = g.get("free", ["Lambda", "Gamma", "K", "Q", "K_L"])
+    if not isinstance(free, list) or not all(isinstance(x, str) for x in free):
+        raise ConfigError(f"[tune.gains].free = {free!r} must be a list of gain names")
+    transform = _choice("[tune.gains].transform", g.get("transform", "log"), tune.TRANSFORMS)
+    boxes = _sub(g, "box", "tune.gains")
+    try:
+        tune.make_parametrization(cfg.gains, free, transform=transform, boxes=boxes)
+    except ValueError as err:
+        raise ConfigError(f"[tune.gains]: {err}") from None
+
+    s = subs["simulated"]
+    sim = tune.SimLoss(
+        error=_choice("[tune.simulated].error", s.get("error", "rms"), tune.ERRORS),
+        last_periods=_opt(s, "last_periods", "tune.simulated", 1, positive=True, integer=True),
+        reduce=_choice("[tune.simulated].reduce", s.get("reduce", "mean"), tune.REDUCTIONS),
+        alpha=_opt(s, "alpha", "tune.simulated", 0.2, positive=True),
+        joint_weights=_per_joint("[tune.simulated].joint_weights", s["joint_weights"], n)
+        if "joint_weights" in s
+        else None,
+        unit=_opt(s, "unit", "tune.simulated", 1e-3, positive=True),
+        torque_rms=_opt(s, "torque_rms", "tune.simulated", 0.0, nonneg=True),
+        chattering=_opt(s, "chattering", "tune.simulated", 0.0, nonneg=True),
+        saturation=_opt(s, "saturation", "tune.simulated", 0.0, nonneg=True),
+        torque_ref=_per_joint("[tune.simulated].torque_ref", s["torque_ref"], n)
+        if "torque_ref" in s
+        else None,
+        torque_limit=_per_joint("[tune.simulated].torque_limit", s["torque_limit"], n)
+        if "torque_limit" in s
+        else None,
+    )
+    try:
+        sim = sim.validate(n, train_periods or exp.periods)
+    except ValueError as err:
+        raise ConfigError(f"[tune.simulated]: {err}") from None
+    if exp.dtype == "float64":
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+
+    b = subs["bound"]
+    source = _choice("[tune.bound].source", b.get("source", "given"), BOUND_SOURCES)
+    fitted = None
+    if source == "fit":
+        given = sorted(set(b) & {"L0", "L1", "L2", "lambda_max_M"})
+        if given:
+            raise ConfigError(
+                f"[tune.bound]: source = 'fit' fits L0, L1, L2, lambda_max_M; remove {given}"
+            )
+        from smrlc_jax import condition3
+
+        fitted = condition3.fit_config(cfg).as_dict()
+    defaults = tune.BoundLoss()
+    pick = lambda k: fitted[k] if fitted else _opt(b, k, "tune.bound", getattr(defaults, k))
+    bound = tune.BoundLoss(
+        L0=pick("L0"),
+        L1=pick("L1"),
+        L2=pick("L2"),
+        lambda_max_M=pick("lambda_max_M"),
+        sigma_s=_opt(b, "sigma_s", "tune.bound", None, positive=True),
+        unit=_opt(b, "unit", "tune.bound", 1e-3, positive=True),
+        infeasible_value=_opt(b, "infeasible_value", "tune.bound", 1e3, nonneg=True),
+        infeasible_slope=_opt(b, "infeasible_slope", "tune.bound", 1e3, nonneg=True),
+    )
+    try:
+        bound = bound.validate()
+    except ValueError as err:
+        raise ConfigError(f"[tune.bound]: {err}") from None
+
+    m = subs["mix"]
+    loss = tune.Loss(
+        kind=kind,
+        simulated=sim,
+        bound=bound,
+        weight_simulated=_opt(m, "simulated", "tune.mix", 1.0, nonneg=True),
+        weight_bound=_opt(m, "bound", "tune.mix", 1.0, nonneg=True),
+    )
+    if kind == "mix" and loss.weight_simulated == loss.weight_bound == 0:
+        raise ConfigError("[tune.mix]: both weights are 0; the loss would be constant")
+
+    bt = subs["batch"]
+    mc = _sub(bt, "montecarlo", "tune.batch")
+    spec = None
+    if mc:
+        if cfg.disturbance is not None:
+            raise ConfigError(
+                "[tune.batch.montecarlo] with an experiment that has a [disturbance] table: "
+                "the sampled disturbances replace it; put it into the Monte-Carlo table"
+            )
+        try:
+            spec = spec_from_dict(mc, plant=exp.plant, horizon=exp.periods * exp.T)
+        except ValueError as err:
+            raise ConfigError(f"[tune.batch.montecarlo]: {err}") from None
+    n_train = _opt(bt, "train", "tune.batch", 8 if spec else 1, positive=True, integer=True)
+    n_held = _opt(bt, "heldout", "tune.batch", 32 if spec else 0, nonneg=True, integer=True)
+    if spec is None and (n_train != 1 or n_held != 0):
+        raise ConfigError(
+            "[tune.batch]: without [tune.batch.montecarlo] the batch is the experiment's one "
+            "plant: train = 1, heldout = 0"
+        )
+    seed = _opt(bt, "seed", "tune.batch", cfg.seed, nonneg=True, integer=True)
+
+    su = subs["surrogate"]
+    sur = tune.Surrogate(
+        kind=_choice("[tune.surrogate].kind", su.get("kind", "boundary"), tune.SURROGATES),
+        delta_start=_opt(su, "delta_start", "tune.surrogate", 0.1, positive=True),
+        delta_end=_opt(su, "delta_end", "tune.surrogate", 1e-4, positive=True),
+        schedule=_choice(
+            "[tune.surrogate].schedule", su.get("schedule", "geometric"), tune.DELTA_SCHEDULES
+        ),
+        anneal=_opt(su, "anneal", "tune.surrogate", 0.5, nonneg=True),
+    )
+    try:
+        sur.validate(exp.reaching)
+    except ValueError as err:
+        raise ConfigError(f"[tune.surrogate]: {err}") from None
+    if "delta" in free and sur.active(exp.reaching):
+        raise ConfigError(
+            "[tune.gains].free names delta, but the experiment's law is reaching = 'sign' (δ "
+            "plays no part; the surrogate's δ follows its schedule): free delta only with "
+            "reaching = 'boundary'"
+        )
+
+    o = subs["optimizer"]
+    options = _sub(o, "options", "tune.optimizer")
+    clip = o.get("clip_norm", 1.0)
+    patience = o.get("patience", 20)
+    opt_name = o.get("name", "adam")
+    if not isinstance(opt_name, str):
+        raise ConfigError(f"[tune.optimizer].name = {opt_name!r} must be an optax optimiser name")
+    opt = tune.OptimizerSpec(
+        name=opt_name,
+        learning_rate=_opt(o, "learning_rate", "tune.optimizer", 0.05, positive=True),
+        options=tuple(sorted(options.items())),
+        schedule=_choice(
+            "[tune.optimizer].schedule", o.get("schedule", "constant"), tune.SCHEDULES
+        ),
+        final_fraction=_opt(o, "final_fraction", "tune.optimizer", 0.1, nonneg=True),
+        warmup_steps=_opt(o, "warmup_steps", "tune.optimizer", 0, nonneg=True, integer=True),
+        clip_norm=None
+        if clip in (0, False)
+        else _num("[tune.optimizer].clip_norm", clip, positive=True),
+        patience=None
+        if patience in (0, False)
+        else _num("[tune.optimizer].patience", patience, positive=True, integer=True),
+        min_delta=_opt(o, "min_delta", "tune.optimizer", 1e-3, nonneg=True),
+        backoff=_opt(o, "backoff", "tune.optimizer", 0.5, positive=True),
+        max_backoffs=_opt(o, "max_backoffs", "tune.optimizer", 8, nonneg=True, integer=True),
+    )
+    try:
+        opt = opt.validate()
+    except ValueError as err:
+        raise ConfigError(f"[tune.optimizer]: {err}") from None
+
+    bl = subs["baseline"]
+    run_bl = bl.get("random_search", True)
+    if not isinstance(run_bl, bool):
+        raise ConfigError(f"[tune.baseline].random_search = {run_bl!r} must be true or false")
+    return Setup(
+        path=Path(path) if path else Path(name),
+        name=run_name,
+        cfg=cfg,
+        experiment_path=exp_path,
+        free=tuple(free),
+        transform=transform,
+        boxes=boxes,
+        loss=loss,
+        bound_source=source,
+        bound_fit=fitted,
+        surrogate=sur,
+        optimizer=opt,
+        steps=n_steps,
+        train_periods=train_periods,
+        spec=spec,
+        n_train=n_train,
+        n_heldout=n_held,
+        seed=seed,
+        baseline=run_bl,
+        budget=_choice("[tune.baseline].budget", bl.get("budget", "compute"), BUDGETS),
+        radius=_opt(bl, "radius", "tune.baseline", 0.5, positive=True),
+        baseline_seed=_opt(bl, "seed", "tune.baseline", seed + 1, nonneg=True, integer=True),
+        raw=raw,
+    )
+
+
+def build(setup: Setup):
+    """(Problem, held-out SampleBatch or None) for a ``Setup``. The held-out samples are the
+    indices after the training ones in the same seeded stream: never used in training."""
+    from smrlc_jax import tune
+
+    cfg = setup.cfg
+    exp = cfg.experiment
+    param = tune.make_parametrization(
+        cfg.gains, setup.free, transform=setup.transform, boxes=setup.boxes
+    )
+    bexp, batch = tune.make_batch(
+        exp,
+        cfg.plant_params,
+        cfg.nominal_params,
+        setup.spec,
+        n_samples=setup.n_train,
+        seed=setup.seed,
+        disturbance=cfg.disturbance,
+    )
+    held = None
+    if setup.spec is not None and setup.n_heldout > 0:
+        _, held = tune.make_batch(
+            exp,
+            cfg.plant_params,
+            cfg.nominal_params,
+            setup.spec,
+            n_samples=setup.n_heldout,
+            seed=setup.seed,
+            start=setup.n_train,
+        )
+    problem = tune.Problem(
+        experiment=exp,
+        gains=cfg.gains,
+        param=param,
+        loss=setup.loss,
+        surrogate=setup.surrogate,
+        batch=batch,
+        batch_experiment=bexp,
+        train_periods=setup.train_periods,
+    )
+    return problem, held
+
+
+def tuned_config(cfg, gains) -> dict:
+    """The experiment's resolved config with the gains replaced (plain TOML-able values)."""
+    raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in cfg.resolved.items()}
+    raw["gains"] = {k: np.asarray(v, np.float64).tolist() for k, v in gains._asdict().items()}
+    return raw
+
+
+def _tuned_toml(setup: Setup, gains) -> str:
+    import tomli_w
+
+    head = (
+        f"# Tuned by `smrlc tune --config {setup.path}` from {setup.experiment_path.name}:\n"
+        "# the complete experiment config with the tuned [gains]; `smrlc simulate --config` and\n"
+        "# `smrlc bound --config` read it as it is.\n"
+    )
+    return head + tomli_w.dumps(tuned_config(setup.cfg, gains))
+
+
+# --- reporting -------------------------------------------------------------------------------
+
+
+def _bound_report(setup: Setup, gains) -> dict:
+    from smrlc_jax import theorem
+
+    inputs = setup.loss.bound.inputs(gains, setup.cfg.experiment.reaching)
+    rep = theorem.bound_report(theorem.bound(gains, inputs, "sound"))
+    rep["inputs"] = {
+        "L0": setup.loss.bound.L0,
+        "L1": setup.loss.bound.L1,
+        "L2": setup.loss.bound.L2,
+        "lambda_max_M": setup.loss.bound.lambda_max_M,
+        "source": setup.bound_source,
+    }
+    return rep
+
+
+def _per_period(ev) -> dict:
+    """Batch means per period and joint of the RMS and max |e| (SI), and the ee max error."""
+    m = ev.metrics
+    out = {
+        "rms_error": np.mean(m.rms_error, axis=0),
+        "max_abs_error": np.mean(m.max_abs_error, axis=0),
+        "worst_rms_error": np.max(m.rms_error, axis=0),
+        "max_abs_torque": np.mean(m.max_abs_torque, axis=0),
+    }
+    if np.all(np.isfinite(m.ee_max_error)):
+        out["ee_max_error"] = np.mean(m.ee_max_error, axis=0)
+    return out
+
+
+def _evaluation(ev) -> dict:
+    return {
+        "loss": ev.loss,
+        "terms": ev.aux,
+        "diverged": int(np.sum(ev.diverged)),
+        "samples": int(ev.diverged.shape[0]),
+        "per_period_mean": _per_period(ev),
+    }
+
+
+class _Progress:
+    """tqdm when available (and not quiet), else a line every tenth of the budget on stderr."""
+
+    def __init__(self, total: int, desc: str, quiet: bool):
+        self.bar = None
+        self.total, self.desc, self.quiet, self.n = total, desc, quiet, 0
+        if quiet:
+            return
+        try:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc=desc, unit="step", file=sys.stderr, leave=True)
+        except ImportError:
+            self.bar = None
+
+    def __call__(self, entry: dict) -> None:
+        self.n += 1
+        loss = entry.get("loss")
+        text = "non-finite (backing off)" if loss is None else f"{loss:.4g}"
+        if self.bar is not None:
+            post = {"loss": text}
+            if "delta_train" in entry:
+                post["δ"] = f"{entry['delta_train']:.3g}"
+            if "best" in entry and entry["best"] is not None:
+                post["best"] = f"{entry['best']:.4g}"
+            self.bar.set_postfix(post, refresh=False)
+            self.bar.update(1)
+        elif not self.quiet and (self.n == 1 or self.n % max(1, self.total // 10) == 0):
+            print(f"{self.desc}: {self.n}/{self.total} loss {text}", file=sys.stderr)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _cost_multiple(problem, theta, delta, repeats: int = 3) -> tuple[float, float, float]:
+    """(gradient time, forward time, ratio): medians of ``repeats`` value-and-gradient and
+    forward-only evaluations of the training loss at θ, interleaved so that both see the same
+    load on a shared machine (each compiled first)."""
+    import jax
+
+    from smrlc_jax import tune
+
+    fwd = lambda: jax.block_until_ready(tune.objective(problem, theta, delta)[0])
+    grad = lambda: jax.block_until_ready(
+        jax.value_and_grad(lambda th: tune.objective(problem, th, delta)[0])(theta)
+    )
+    fwd(), grad()
+    tf, tg = [], []
+    for _ in range(repeats):
+        for fn, times in ((fwd, tf), (grad, tg)):
+            t = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t)
+    f, g = float(np.median(tf)), float(np.median(tg))
+    return g, f, g / f if f > 0 else math.nan
+
+
+def _plots(out: Path, setup: Setup, problem, res, evs: dict, rs) -> list[Path]:
+    from smrlc_jax import plots
+
+    files = []
+    hist = [h for h in res.history if h["accepted"]]
+    steps = np.array([h["step"] for h in hist], dtype=float)
+    if steps.size:
+        panels = [("training loss (surrogate law)", {"loss": np.array([h["loss"] for h in hist])})]
+        panels.append(("gradient norm (θ)", {"‖∇L‖": np.array([h["grad_norm"] for h in hist])}))
+        files.append(
+            plots.time_series(
+                steps, panels, out / "loss.png", ylabel="", xlabel="optimiser step",
+                title=f"{setup.name}: loss and gradient norm",
+            )
+        )  # fmt: skip
+        names = problem.experiment.plant.joint_names
+        gp = []
+        for k in setup.free:
+            g0 = np.asarray(getattr(setup.cfg.gains, k), float)
+            vals = np.array([h["gains"][k] for h in hist]) / g0
+            gp.append((k, {j: vals[:, i] for i, j in enumerate(names)}))
+        files.append(
+            plots.time_series(
+                steps, gp, out / "gains.png", ylabel="gain / initial", xlabel="optimiser step",
+                title=f"{setup.name}: free gains over the iterations",
+            )
+        )  # fmt: skip
+    key = "heldout" if "heldout" in evs else "train"
+    units = problem.experiment.plant.joint_units
+    scale = 1e3
+    panels = []
+    for i, (jn, u) in enumerate(zip(problem.experiment.plant.joint_names, units, strict=True)):
+        series = {
+            label: scale * evs[key][tag]["per_period_mean"]["rms_error"][:, i]
+            for tag, label in LABELS.items()
+            if tag in evs[key]
+        }  # fmt: skip
+        panels.append((f"{jn} ({'mrad' if u == 'rad' else 'mm'})", series))
+    files.append(
+        plots.per_period(
+            panels, out / "per_period.png", ylabel="RMS error, batch mean",
+            title=f"{setup.name}: per-period RMS error on the {key} batch, user's law",
+        )
+    )  # fmt: skip
+    if rs is not None:
+        best = np.array([h["best"] if h["best"] is not None else np.nan for h in rs.history])
+        files.append(
+            plots.time_series(
+                np.arange(best.size, dtype=float),
+                [("random search: best loss so far (user's law)", {"best": best})],
+                out / "random_search.png", ylabel="loss", xlabel="candidate",
+            )
+        )  # fmt: skip
+    return files
+
+
+def run(args) -> int:
+    from smrlc_jax import tune
+    from smrlc_jax.cli import UsageError
+    from smrlc_jax.results import check_writable, provenance, write_atomic, write_json
+
+    t_start = time.perf_counter()
+    if args.steps is not None and args.steps < 1:
+        raise UsageError(f"--steps {args.steps}: zero budget; give at least 1 optimiser step")
+    setup = read_setup(args.config, steps=args.steps)
+    out = Path(args.out or f"{OUT_ROOT}/{setup.name}")
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {str(out)!r} is a file; give a folder")
+    for f in OUTPUTS:
+        check_writable(out / f, force=args.force)
+    try:
+        problem, held = build(setup)
+    except ValueError as err:
+        raise ConfigError(f"[tune]: {err}") from None
+    exp = problem.experiment
+    sur_on = problem.uses_surrogate
+    print(
+        f"tune {setup.name}: {setup.loss.kind} loss on {exp.plant.name}, {exp.controller} "
+        f"({exp.reaching} law), free {', '.join(setup.free)}; {setup.steps} steps of "
+        f"{setup.optimizer.name}; batch {setup.n_train} train / {setup.n_heldout} held out; "
+        f"training horizon {problem.train_exp.periods} periods"
+        + (
+            f"; surrogate s/(|s|+δ), δ {problem.surrogate.delta_start:g} → "
+            f"{problem.surrogate.delta_end:g}"
+            if sur_on
+            else ""
+        )
+    )
+    gains0 = setup.cfg.gains
+    evs = {"train": {"before": _evaluation(tune.evaluate(problem, gains0))}}
+    if held is not None:
+        evs["heldout"] = {"before": _evaluation(tune.evaluate(problem, gains0, held))}
+
+    bar = _Progress(setup.steps, "tune", args.quiet)
+    try:
+        res = tune.tune(problem, setup.optimizer, steps=setup.steps, callback=bar)
+    except FloatingPointError as err:
+        raise UsageError(f"{err}: change the initial gains or the loss") from None
+    finally:
+        bar.close()
+    t_tune = res.wall_s
+
+    evs["train"]["after"] = _evaluation(tune.evaluate(problem, res.gains))
+    if held is not None:
+        evs["heldout"]["after"] = _evaluation(tune.evaluate(problem, res.gains, held))
+
+    delta_end = problem.surrogate.delta_end if sur_on else None
+    t_grad, t_fwd, multiple = _cost_multiple(problem, res.theta, delta_end)
+    step_times = [h["wall_s"] for h in res.history[1:]]
+
+    rs = None
+    baseline = None
+    if setup.baseline and not args.no_baseline:
+        n_rs = res.steps if setup.budget == "evaluations" else max(1, round(res.steps * multiple))
+        bar = _Progress(n_rs, "random search", args.quiet)
+        try:
+            rs = tune.random_search(
+                problem,
+                evaluations=n_rs,
+                radius=setup.radius,
+                seed=setup.baseline_seed,
+                callback=bar,
+            )
+        finally:
+            bar.close()
+        evs["train"]["random_search"] = _evaluation(tune.evaluate(problem, rs.gains))
+        if held is not None:
+            evs["heldout"]["random_search"] = _evaluation(tune.evaluate(problem, rs.gains, held))
+        baseline = {
+            "method": "random search θ = θ0 + radius·z, z ~ N(0, I), best kept (θ0 included)",
+            "budget": setup.budget,
+            "evaluations": n_rs,
+            "radius": setup.radius,
+            "seed": setup.baseline_seed,
+            "best_training_loss_user_law": rs.loss,
+            "wall_s": rs.wall_s,
+            "gains": {k: np.asarray(v).tolist() for k, v in rs.gains._asdict().items()},
+        }
+
+    key = "heldout" if held is not None else "train"
+    before, after = evs[key]["before"]["loss"], evs[key]["after"]["loss"]
+    summary = {
+        "command": "smrlc tune",
+        "name": setup.name,
+        "tuning_config": setup.raw,
+        "experiment_config": str(setup.experiment_path),
+        "status": res.status,
+        "steps": res.steps,
+        "selected_step": res.selected_step,
+        "accepted_steps": sum(h["accepted"] for h in res.history),
+        "loss_kind": setup.loss.kind,
+        "gradient_of": (
+            "the loss on the training batch with s/(|s|+δ_t) in place of sgn(s) (surrogate)"
+            if sur_on
+            else f"the loss on the training batch with the user's law ({exp.reaching})"
+        )
+        if setup.loss.uses_simulation
+        else "the theorem's sound ultimate bound (envelope theorem at the grid-optimal c, σ_S)",
+        "evaluated_with": f"the user's law ({exp.reaching}), {exp.periods} periods",
+        "initial_gains": {k: np.asarray(v).tolist() for k, v in gains0._asdict().items()},
+        "tuned_gains": {k: np.asarray(v).tolist() for k, v in res.gains._asdict().items()},
+        "evaluations": evs,
+        "loss_ratio_after_over_before": after / before if before else None,
+        "report_batch": key,
+        "bound_before": _bound_report(setup, gains0),
+        "bound_after": _bound_report(setup, res.gains),
+        "bound_fit": setup.bound_fit,
+        "wall_s": {
+            "tune": t_tune,
+            "first_step_with_compile": res.history[0]["wall_s"],
+            "step_median": float(np.median(step_times)) if step_times else None,
+            "gradient_median_interleaved": t_grad,
+            "forward_median_interleaved": t_fwd,
+        },
+        "gradient_cost_multiple": multiple,
+        "baseline": baseline,
+        "provenance": provenance(config=setup.cfg.resolved, seed=setup.seed),
+    }
+    if setup.bound_fit is not None and {"Lambda", "Gamma"} & set(setup.free):
+        summary["bound_note"] = (
+            "L0, L1, L2 were fitted at the initial gains; d depends on Λ and Γ, which are "
+            "free here, so the bound after tuning uses that (stale) fit"
+        )
+
+    files = [write_json(out / "history.json", res.history)]
+    files.append(write_atomic(out / "tuned.toml", _tuned_toml(setup, res.gains)))
+    if rs is not None:
+        files.append(write_json(out / "random_search.json", rs.history))
+    files += _plots(out, setup, problem, res, evs, rs)
+    summary["wall_s"]["total"] = time.perf_counter() - t_start
+    summary["files"] = sorted(p.name for p in files) + ["summary.json"]
+    write_json(out / "summary.json", summary)
+
+    u = lambda v: "none" if v is None else f"{1e3 * v:.4g} mm"
+    print(
+        f"status {res.status} after {res.steps} steps ({t_tune:.1f} s; "
+        f"gradient ≈ {multiple:.1f}× a forward pass)"
+    )
+    print(
+        f"{key} loss (user's law): before {before:.4g}, tuned {after:.4g} "
+        f"(ratio {after / before:.3f})"
+    )
+    for tag in evs[key]:
+        ev = evs[key][tag]
+        last = ev["per_period_mean"]["rms_error"][-1]
+        text = ", ".join(
+            "none" if v is None else f"{1e3 * v:.4g}" for v in np.asarray(last).tolist()
+        )
+        print(
+            f"  {LABELS[tag]:>13}: last-period RMS error per joint (mrad | mm, batch mean) "
+            f"[{text}], diverged {ev['diverged']}/{ev['samples']}"
+        )
+    if rs is not None:
+        print(
+            f"random search ({baseline['evaluations']} evaluations, {setup.budget} budget): "
+            f"{key} loss {evs[key]['random_search']['loss']:.4g}"
+        )
+    print(
+        f"bound (sound): before {u(summary['bound_before']['ultimate_bound'])}, "
+        f"after {u(summary['bound_after']['ultimate_bound'])}"
+    )
+    print(f"wrote {out}/: {', '.join(summary['files'])} in {summary['wall_s']['total']:.0f} s")
+    return 0

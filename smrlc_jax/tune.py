@@ -1,0 +1,1050 @@
+"""Gain tuning: a positive parametrisation, losses that are pure functions of the gains, and an
+optax loop with a NaN guard; a random-search baseline over the same parametrisation.
+
+What the gradient is of
+-----------------------
+The optimiser sees the unconstrained vector θ (one entry per free gain and joint) and the loss
+
+    L(θ) = w_sim · L_sim(g(θ)) + w_bound · L_bound(g(θ))
+
+where g(θ) are the gains (``Parametrization``). L_sim is computed by ``simulate`` on the
+*training* experiment: the user's experiment with ``remat=True`` (each block of learning steps
+under ``jax.checkpoint``), optionally fewer periods (``train_periods``), and, when the user's law
+is the exact ``sign``, the boundary-layer law s/(|s| + δ_t) (Eq. 36) in its place, with δ_t
+following the surrogate's width schedule (``Surrogate``). jnp.sign has a zero derivative almost
+everywhere, so the gradient of the sign-law loss is no guide; the gradient reported is the exact
+reverse-mode derivative of the *surrogate* loss at the current width δ_t (the plant's own
+friction uses tanh, so the closed loop is differentiable). When the user's law is ``boundary``
+the training law is the user's law and the gradient is of the loss that is reported. L_bound is
+the theorem's ``sound`` ultimate bound (``theorem.bound``), differentiated as that module says:
+the partial derivative at the grid-optimal (c, σ_S) held fixed (envelope theorem); where R_S is
+not positive definite for any (c, σ_S) of the grid it is replaced by a finite penalty that grows
+with the distance from feasibility (``feasibility_margin``). The tuned gains are always
+evaluated again with the user's own law (``evaluate``), and those are the numbers to report.
+
+Layers: this module computes; it does not read files or print (``cli_tune`` does). Every
+simulation goes through one jitted, vmapped function per experiment (``observe``), whose VJP is
+compiled once and reused by every loss built on it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import inspect
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from smrlc_jax import theorem
+from smrlc_jax.disturbance import (
+    Disturbance,
+    MonteCarloSpec,
+    plant_for,
+    sample,
+    sample_key,
+    simulation_key,
+)
+from smrlc_jax.gains import GAIN_NAMES, Gains
+from smrlc_jax.sim import Experiment, Metrics, simulate
+
+TRANSFORMS = ("log", "softplus")
+ERRORS = ("rms", "max", "ee_max")
+REDUCTIONS = ("mean", "cvar")
+LOSS_KINDS = ("simulated", "bound", "mix")
+SURROGATES = ("boundary", "none")
+SCHEDULES = ("constant", "cosine", "exponential", "warmup_cosine")
+DELTA_SCHEDULES = ("geometric", "linear", "constant")
+
+_SOFTPLUS_ONE = math.log(math.e - 1.0)  # softplus(_SOFTPLUS_ONE) = 1
+
+
+# --- the parametrisation ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Parametrization:
+    """Which gains are free and how θ maps to them, keeping every gain > 0 (static, hashable).
+
+    free: names from ``GAIN_NAMES``; the others stay at the base gains. transform: ``log``
+    (g = g_ref·e^θ) or ``softplus`` (g = g_ref·softplus(θ + log(e − 1))), so that θ = 0 is the
+    reference g_ref (the initial gains) in both. boxes: per gain name, per-joint (lo, hi) with
+    0 < lo < hi ≤ inf; a finite box maps through a logistic σ(θ): ``log`` gives
+    log g = log lo + (log hi − log lo)·σ(θ) (uniform in log g), ``softplus`` gives
+    g = lo + (hi − lo)·σ(θ); an infinite upper end keeps the unbounded map shifted by lo
+    (g = lo + g_ref·e^θ, resp. softplus). θ: dict name → (n,) array. Build with
+    ``make_parametrization``, which validates.
+    """
+
+    free: tuple[str, ...]
+    transform: str
+    reference: tuple[tuple[float, ...], ...]  # per free gain, (n,) g_ref
+    boxes: tuple[tuple[tuple[float, ...], tuple[float, ...]] | None, ...]  # per free gain
+
+    def _one(self, i: int, theta):
+        ref = jnp.asarray(self.reference[i], theta.dtype)
+        box = self.boxes[i]
+        if box is not None and np.all(np.isfinite(box[1])):
+            lo, hi = (jnp.asarray(b, theta.dtype) for b in box)
+            u = jax.nn.sigmoid(theta)
+            if self.transform == "log":
+                return jnp.exp(jnp.log(lo) + (jnp.log(hi) - jnp.log(lo)) * u)
+            return lo + (hi - lo) * u
+        lo = 0.0 if box is None else jnp.asarray(box[0], theta.dtype)
+        if self.transform == "log":
+            return lo + ref * jnp.exp(theta)
+        return lo + ref * jax.nn.softplus(theta + _SOFTPLUS_ONE)
+
+    def _inverse(self, i: int, g):
+        g = np.asarray(g, np.float64)
+        ref = np.asarray(self.reference[i])
+        box = self.boxes[i]
+        if box is not None and np.all(np.isfinite(box[1])):
+            lo, hi = (np.asarray(b) for b in box)
+            u = (
+                (np.log(g / lo) / np.log(hi / lo))
+                if self.transform == "log"
+                else (g - lo) / (hi - lo)
+            )
+            return np.log(u) - np.log1p(-u)
+        lo = 0.0 if box is None else np.asarray(box[0])
+        x = (g - lo) / ref
+        if self.transform == "log":
+            return np.log(x)
+        # softplus⁻¹(x) = x + log(−expm1(−x)), stable for large x
+        return x + np.log(-np.expm1(-x)) - _SOFTPLUS_ONE
+
+    def to_gains(self, theta: dict, base: Gains) -> Gains:
+        """The gains for θ (dict name → (n,)); gains not free come from ``base``."""
+        return base._replace(**{k: self._one(i, theta[k]) for i, k in enumerate(self.free)})
+
+    def to_theta(self, gains: Gains, dtype=None) -> dict:
+        """θ of ``gains`` (the inverse of ``to_gains``); each free gain must lie inside its box."""
+        out = {}
+        for i, k in enumerate(self.free):
+            g = np.asarray(getattr(gains, k), np.float64)
+            box = self.boxes[i]
+            if box is not None:
+                lo, hi = (np.asarray(b) for b in box)
+                if np.any(g <= lo) or np.any(g >= hi):
+                    raise ValueError(
+                        f"gain {k} = {g.tolist()} must lie strictly inside its box "
+                        f"[{lo.tolist()}, {hi.tolist()}]"
+                    )
+            out[k] = jnp.asarray(self._inverse(i, g), dtype or jnp.asarray(0.0).dtype)
+        return out
+
+
+def make_parametrization(
+    gains: Gains,
+    free,
+    *,
+    transform: str = "log",
+    boxes: dict | None = None,
+) -> Parametrization:
+    """Validated ``Parametrization`` around the reference ``gains`` (the initial gains).
+
+    free: gain names (a subset of ``GAIN_NAMES``, no repeats, at least one); boxes: name →
+    (lo, hi) with scalars or per-joint lists; every name in boxes must be free. Raises
+    ``ValueError`` saying what to change.
+    """
+    free = tuple(free)
+    n = gains.n_dof
+    if not free:
+        raise ValueError(f"no free gains: name at least one of {list(GAIN_NAMES)}")
+    unknown = sorted(set(free) - set(GAIN_NAMES))
+    if unknown:
+        raise ValueError(f"unknown gain name(s) {unknown}; allowed: {list(GAIN_NAMES)}")
+    if len(set(free)) != len(free):
+        raise ValueError(f"free gains {list(free)} name a gain twice")
+    if transform not in TRANSFORMS:
+        raise ValueError(f"transform = {transform!r}; allowed: {list(TRANSFORMS)}")
+    boxes = dict(boxes or {})
+    unknown = sorted(set(boxes) - set(GAIN_NAMES))
+    if unknown:
+        raise ValueError(f"box for unknown gain name(s) {unknown}; allowed: {list(GAIN_NAMES)}")
+    not_free = sorted(set(boxes) - set(free))
+    if not_free:
+        raise ValueError(f"box for gain(s) {not_free} that are not free; free: {list(free)}")
+    ref, bx = [], []
+    for k in free:
+        g = np.asarray(getattr(gains, k), np.float64)
+        if not np.all(np.isfinite(g)) or np.any(g <= 0):
+            raise ValueError(f"initial gain {k} = {g.tolist()} must be finite and > 0")
+        ref.append(tuple(g.tolist()))
+        if k not in boxes:
+            bx.append(None)
+            continue
+        raw = boxes[k]
+        if not isinstance(raw, list | tuple) or len(raw) != 2:
+            raise ValueError(f"box {k} = {raw!r}: give [lo, hi] (scalars or per-joint lists)")
+        try:
+            lo, hi = (np.broadcast_to(np.asarray(b, np.float64), (n,)) for b in raw)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"box {k} = {raw!r}: lo and hi must be numbers or lists of {n} numbers"
+            ) from None
+        if np.any(np.isnan(lo)) or np.any(np.isnan(hi)) or not np.all(np.isfinite(lo)):
+            raise ValueError(f"box {k} = {raw!r}: lo must be finite and hi a number (inf allowed)")
+        if np.any(lo <= 0):
+            raise ValueError(f"box {k}: lower end {lo.tolist()} must be > 0 (gains stay positive)")
+        if np.any(lo >= hi):
+            raise ValueError(
+                f"box {k}: lower end {lo.tolist()} must be below the upper end {hi.tolist()}"
+            )
+        if np.any(g <= lo) or np.any(g >= hi):
+            raise ValueError(
+                f"initial gain {k} = {g.tolist()} lies outside its box "
+                f"[{lo.tolist()}, {hi.tolist()}]: widen the box or change the start"
+            )
+        bx.append((tuple(lo.tolist()), tuple(hi.tolist())))
+    return Parametrization(free=free, transform=transform, reference=tuple(ref), boxes=tuple(bx))
+
+
+# --- batches and the batched simulation ------------------------------------------------------
+
+
+class SampleBatch(NamedTuple):
+    """B simulation samples: pytrees with a leading axis B, and one in-loop noise key each."""
+
+    plant_params: Any
+    nominal_params: Any
+    disturbance: Disturbance
+    keys: jax.Array  # (B,) typed keys
+
+    @property
+    def size(self) -> int:
+        return int(self.keys.shape[0])
+
+
+def make_batch(
+    exp: Experiment,
+    plant_params,
+    nominal_params,
+    spec: MonteCarloSpec | None,
+    *,
+    n_samples: int,
+    seed: int,
+    start: int = 0,
+    disturbance: Disturbance | None = None,
+) -> tuple[Experiment, SampleBatch]:
+    """Samples start..start+n_samples−1 of ``spec`` (``disturbance.sample``) as a ``SampleBatch``,
+    and the experiment to run them on (Stribeck-wrapped when the spec has that term).
+
+    Sample i and its noise key are those of ``montecarlo.run_batch`` with the same seed, so a
+    held-out batch is simply a disjoint index range. Without a spec: one sample, the given
+    parameters and ``disturbance``.
+    """
+    dtype = jnp.dtype(exp.dtype)
+    key = jax.random.key(seed)
+    idx = jnp.arange(start, start + n_samples)
+    keys = jax.vmap(lambda i: simulation_key(sample_key(key, i)))(idx)
+    if spec is None:
+        if n_samples != 1:
+            raise ValueError("without a Monte-Carlo spec the batch is the one given plant")
+        lift = lambda t: jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype)[None], t)
+        dist = disturbance if disturbance is not None else Disturbance()
+        return exp, SampleBatch(lift(plant_params), lift(nominal_params), lift(dist), keys)
+    plant = plant_for(spec, exp.plant)
+    run_exp = exp if plant is exp.plant else dataclasses.replace(exp, plant=plant)
+    cast = lambda t: jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), t)
+    p, nom, dist = sample(
+        spec, key, n_samples, cast(plant_params), cast(nominal_params), start=start, dtype=dtype
+    )
+    return run_exp, SampleBatch(p, nom, dist, keys)
+
+
+class Observation(NamedTuple):
+    """What a loss may read of a batch of runs; leading axis B (samples), then P (periods)."""
+
+    metrics: Metrics  # leaves (B, P, n); ee_max_error (B, P)
+    diverged: jnp.ndarray  # (B,) bool
+    rms_torque: jnp.ndarray | None  # (B, P, n) RMS of the applied u over each period
+    rms_torque_step: jnp.ndarray | None  # (B, P, n) RMS of u_k − u_{k−1} (chattering)
+
+
+@functools.partial(jax.jit, static_argnames=("exp", "torque_stats"))
+def observe(exp: Experiment, gains: Gains, batch: SampleBatch, torque_stats: bool = False):
+    """``simulate`` vmapped over the samples of ``batch``; one compilation per (exp, flag).
+
+    torque_stats: also return per-period torque statistics, from the full-rate trace (costs the
+    trace's memory: B·P·S·n values per field).
+    """
+    run = dataclasses.replace(exp, trace=torque_stats)
+
+    def one(p, nom, dist, key):
+        res = simulate(run, gains, p, nom, dist, key)
+        if not torque_stats:
+            return res.metrics, res.diverged, None, None
+        u = res.trace.u  # (P, S, n)
+        du = jnp.diff(u, axis=1)
+        return (
+            res.metrics,
+            res.diverged,
+            jnp.sqrt(jnp.mean(u * u, axis=1)),
+            jnp.sqrt(jnp.mean(du * du, axis=1)),
+        )
+
+    out = jax.vmap(one)(batch.plant_params, batch.nominal_params, batch.disturbance, batch.keys)
+    return Observation(*out)
+
+
+# --- losses ----------------------------------------------------------------------------------
+
+
+def _tuple_or_none(x, n, what):
+    if x is None:
+        return None
+    a = np.broadcast_to(np.asarray(x, np.float64), (n,))
+    if not np.all(np.isfinite(a)) or np.any(a <= 0):
+        raise ValueError(f"{what} = {np.asarray(x).tolist()} must be finite and > 0 per joint")
+    return tuple(a.tolist())
+
+
+@dataclass(frozen=True)
+class SimLoss:
+    """The simulated loss per sample, then reduced over the batch (static, hashable).
+
+    error: ``rms`` (RMS over the last ``last_periods`` periods, per joint), ``max`` (max |e| over
+    them, per joint), both folded over joints as ‖w ⊙ err‖₂ with ``joint_weights`` w (default
+    1; e.g. 0.3 m/rad turns θ into arc length at R ≈ 0.3 m), or ``ee_max`` (end-effector max
+    error, m). Divided by ``unit`` (1e-3: the loss reads in mm, resp. mrad).
+    Penalties, added per sample before the reduction (weights ≥ 0, in units of the loss):
+    ``torque_rms``·Σ_j (RMS u_j / torque_ref_j)² over the last periods; ``chattering``·
+    Σ_j (RMS Δu_j / torque_ref_j)² over the last periods, Δu_k = u_k − u_{k−1} (a first
+    difference, so this measures the high-frequency content of u); ``saturation``·
+    Σ_j max(0, max|u_j|/torque_limit_j − 1)² over all periods. torque_ref (N·m or N per joint)
+    defaults to torque_limit when given, else 1.
+    reduce: ``mean`` over the batch, or ``cvar``: the mean of the worst ⌈α·B⌉ samples.
+    """
+
+    error: str = "rms"
+    last_periods: int = 1
+    reduce: str = "mean"
+    alpha: float = 0.2
+    joint_weights: tuple[float, ...] | None = None
+    unit: float = 1e-3
+    torque_rms: float = 0.0
+    chattering: float = 0.0
+    saturation: float = 0.0
+    torque_ref: tuple[float, ...] | None = None
+    torque_limit: tuple[float, ...] | None = None
+
+    @property
+    def torque_stats(self) -> bool:
+        return self.torque_rms > 0 or self.chattering > 0
+
+    def validate(self, n_dof: int, periods: int) -> SimLoss:
+        if self.error not in ERRORS:
+            raise ValueError(f"error = {self.error!r}; allowed: {list(ERRORS)}")
+        if self.reduce not in REDUCTIONS:
+            raise ValueError(f"reduce = {self.reduce!r}; allowed: {list(REDUCTIONS)}")
+        if not (isinstance(self.last_periods, int) and 1 <= self.last_periods <= periods):
+            raise ValueError(
+                f"last_periods = {self.last_periods!r} must be a whole number in 1..{periods}"
+            )
+        if not 0 < self.alpha <= 1:
+            raise ValueError(f"alpha = {self.alpha} must be in (0, 1] (the worst fraction)")
+        if not (math.isfinite(self.unit) and self.unit > 0):
+            raise ValueError(f"unit = {self.unit} must be finite and > 0")
+        for k in ("torque_rms", "chattering", "saturation"):
+            v = getattr(self, k)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"penalty {k} = {v} must be a finite weight ≥ 0")
+        if self.saturation > 0 and self.torque_limit is None:
+            raise ValueError("penalty saturation > 0 needs torque_limit (N·m or N per joint)")
+        return dataclasses.replace(
+            self,
+            joint_weights=_tuple_or_none(self.joint_weights, n_dof, "joint_weights"),
+            torque_ref=_tuple_or_none(self.torque_ref, n_dof, "torque_ref"),
+            torque_limit=_tuple_or_none(self.torque_limit, n_dof, "torque_limit"),
+        )
+
+
+def cvar(values, alpha: float):
+    """Mean of the worst (largest) ⌈α·B⌉ of ``values`` (B,): the conditional value at risk."""
+    k = max(1, int(math.ceil(alpha * values.shape[0] - 1e-9)))
+    return jnp.mean(jax.lax.top_k(values, k)[0])
+
+
+def _safe_norm(x, axis=-1):
+    sq = jnp.sum(x * x, axis=axis)
+    pos = sq > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+
+def simulated_loss(spec: SimLoss, obs: Observation):
+    """(loss, aux) from a batch ``Observation``; aux holds the batch means of every term."""
+    m, k = obs.metrics, spec.last_periods
+    dtype = m.rms_error.dtype
+    n = m.rms_error.shape[-1]
+    if spec.error == "ee_max":
+        err = jnp.max(m.ee_max_error[:, -k:], axis=1) / spec.unit
+    else:
+        if spec.error == "rms":
+            per_joint = jnp.sqrt(jnp.mean(m.rms_error[:, -k:] ** 2, axis=1))
+        else:
+            per_joint = jnp.max(m.max_abs_error[:, -k:], axis=1)
+        w = jnp.ones(n, dtype) if spec.joint_weights is None else jnp.asarray(spec.joint_weights)
+        err = _safe_norm(w.astype(dtype) * per_joint) / spec.unit
+    total = err
+    aux = {"error": jnp.mean(err)}
+    ref = spec.torque_ref or spec.torque_limit or (1.0,) * n
+    ref = jnp.asarray(ref, dtype)
+    if spec.torque_stats:
+        mean_sq = lambda x: jnp.mean(x[:, -k:] ** 2, axis=1)  # (B, n)
+        if spec.torque_rms > 0:
+            t = spec.torque_rms * jnp.sum(mean_sq(obs.rms_torque) / ref**2, axis=-1)
+            total, aux["torque_rms"] = total + t, jnp.mean(t)
+        if spec.chattering > 0:
+            t = spec.chattering * jnp.sum(mean_sq(obs.rms_torque_step) / ref**2, axis=-1)
+            total, aux["chattering"] = total + t, jnp.mean(t)
+    if spec.saturation > 0:
+        peak = jnp.max(m.max_abs_torque, axis=1)  # (B, n)
+        over = jnp.maximum(peak / jnp.asarray(spec.torque_limit, dtype) - 1.0, 0.0)
+        t = spec.saturation * jnp.sum(over**2, axis=-1)
+        total, aux["saturation"] = total + t, jnp.mean(t)
+    value = jnp.mean(total) if spec.reduce == "mean" else cvar(total, spec.alpha)
+    aux["worst"] = jnp.max(total)
+    aux["diverged"] = jnp.sum(obs.diverged)
+    return value, aux
+
+
+@dataclass(frozen=True)
+class BoundLoss:
+    """The theorem's ultimate bound, convention ``sound`` (THEORY §5), divided by ``unit``.
+
+    L0, L1, L2: Condition 3 (‖d‖ ≤ L0 + L1‖ė‖ + L2‖e‖); lambda_max_M: λ_max(M) over the path.
+    Defaults are THEORY §5's example values (L0 = 2, L1 = L2 = 0.1, λ_max(M) = 5), not a fit to
+    the plant. sigma_s: fix σ_S (None: optimised on the theorem's grid). Where no (c, σ_S) of
+    the grid makes R_S positive definite the loss is ``infeasible_value`` +
+    ``infeasible_slope``·max(0, −margin) (``feasibility_margin``, in 1/s): finite, and growing
+    with the distance from feasibility, so that the gradient points back. With the boundary-layer
+    law, Σ q_i δ_i enters ε (``theorem.bound``'s layer_offset).
+    """
+
+    L0: float = 2.0
+    L1: float = 0.1
+    L2: float = 0.1
+    lambda_max_M: float = 5.0
+    sigma_s: float | None = None
+    unit: float = 1e-3
+    infeasible_value: float = 1e3
+    infeasible_slope: float = 1e3
+
+    def validate(self) -> BoundLoss:
+        for k in ("L0", "L1", "L2", "lambda_max_M", "unit", "infeasible_value", "infeasible_slope"):
+            v = getattr(self, k)
+            ok = math.isfinite(v) and (v > 0 if k in ("lambda_max_M", "unit") else v >= 0)
+            if not ok:
+                rule = "> 0" if k in ("lambda_max_M", "unit") else "≥ 0"
+                raise ValueError(f"bound {k} = {v} must be finite and {rule}")
+        if self.sigma_s is not None and not (math.isfinite(self.sigma_s) and self.sigma_s > 0):
+            raise ValueError(f"bound sigma_s = {self.sigma_s} must be finite and > 0")
+        return self
+
+    def inputs(self, gains: Gains, reaching: str) -> theorem.BoundInputs:
+        offset = jnp.sum(gains.Q * gains.delta) if reaching == "boundary" else 0.0
+        return theorem.BoundInputs(
+            self.L0, self.L1, self.L2, self.lambda_max_M, self.sigma_s, layer_offset=offset
+        )
+
+
+@functools.partial(jax.jit, static_argnames=("n_grid",))
+def feasibility_margin(gains: Gains, inputs: theorem.BoundInputs, n_grid: int = 24):
+    """max over a (c, σ_S) grid of λ_min(S R_S S), S = diag(D)^(−1/2) (1/s): > 0 iff some grid
+    point makes R_S positive definite (the ``sound`` theorem applies); ≤ 0 says how far not.
+
+    D is THEORY §5's V_S ≤ ½xᵀDx matrix; its diagonal (λ_max(M), σ_S, σ_S(λ_max(Γ) +
+    cλ_max(Λ))) does not depend on R_S, so the measure grows whenever R_S does (in the
+    positive-semidefinite order), and where it is positive it is within a constant factor of
+    the theorem's rate γ. The grid is the theorem's own (c = λ_min(Λ)·logistic(w),
+    w ∈ [−9, 9]; σ_S = k_m λ_min(Λ)·10^v, v ∈ [−8, 4], or the given σ_S).
+    """
+    dtype = jnp.result_type(*gains)
+    lam_m, k_m = jnp.min(gains.Lambda), jnp.min(gains.K)
+    lam_M, gam_M = jnp.max(gains.Lambda), jnp.max(gains.Gamma)
+    w = jnp.linspace(-9.0, 9.0, n_grid, dtype=dtype)
+    if inputs.sigma_s is None:
+        sig = k_m * lam_m * 10.0 ** jnp.linspace(-8.0, 4.0, n_grid, dtype=dtype)
+    else:
+        sig = jnp.asarray([inputs.sigma_s], dtype)
+    W, Sg = (x.ravel() for x in jnp.meshgrid(w, sig, indexing="ij"))
+
+    def one(wi, si):
+        c = jax.nn.sigmoid(wi) * lam_m
+        R = theorem.bound(gains, inputs._replace(sigma_s=si), "sound", c=c).R
+        diag_D = jnp.stack([jnp.asarray(inputs.lambda_max_M, dtype), si, si * (gam_M + c * lam_M)])
+        d = 1.0 / jnp.sqrt(diag_D)
+        return jnp.linalg.eigvalsh(d[:, None] * R * d[None, :])[0]
+
+    return jnp.max(jax.vmap(one)(W, Sg))
+
+
+def bound_loss(spec: BoundLoss, gains: Gains, reaching: str):
+    """(loss, aux): the ``sound`` ultimate bound / unit, or the finite infeasibility penalty."""
+    inputs = spec.inputs(gains, reaching)
+    res = theorem.bound(gains, inputs, "sound")
+    margin = feasibility_margin(gains, inputs)
+    value = jnp.where(
+        res.valid,
+        res.ultimate_bound / spec.unit,
+        spec.infeasible_value + spec.infeasible_slope * jnp.maximum(-margin, 0.0),
+    )
+    aux = {
+        "bound": jnp.where(res.valid, res.ultimate_bound / spec.unit, jnp.inf),
+        "gamma": res.gamma,
+        "feasible": res.valid,
+        "margin": margin,
+    }
+    return value, aux
+
+
+@dataclass(frozen=True)
+class Loss:
+    """kind: ``simulated``, ``bound`` or ``mix`` (weight_simulated·L_sim + weight_bound·L_bound)."""
+
+    kind: str = "simulated"
+    simulated: SimLoss = SimLoss()
+    bound: BoundLoss = BoundLoss()
+    weight_simulated: float = 1.0
+    weight_bound: float = 1.0
+
+    @property
+    def uses_simulation(self) -> bool:
+        return self.kind in ("simulated", "mix")
+
+    @property
+    def uses_bound(self) -> bool:
+        return self.kind in ("bound", "mix")
+
+
+# --- the surrogate and the problem -----------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Surrogate:
+    """How the sign law is smoothed for training (static).
+
+    kind ``boundary``: train with s/(|s| + δ_t) (Eq. 36) in place of sgn(s); δ_t goes from
+    delta_start to delta_end over the first ``anneal`` fraction of the steps (``geometric``,
+    ``linear`` or ``constant`` = delta_end throughout), then stays at delta_end. kind ``none``:
+    train with the user's law as it is (only sensible for the boundary law; sgn has no useful
+    derivative). With the user's law ``boundary`` the surrogate is not used: training uses the
+    user's own δ (which may then be a free gain).
+    """
+
+    kind: str = "boundary"
+    delta_start: float = 0.1
+    delta_end: float = 1e-4
+    schedule: str = "geometric"
+    anneal: float = 0.5
+
+    def validate(self, reaching: str) -> Surrogate:
+        if self.kind not in SURROGATES:
+            raise ValueError(f"surrogate kind = {self.kind!r}; allowed: {list(SURROGATES)}")
+        if self.schedule not in DELTA_SCHEDULES:
+            raise ValueError(
+                f"surrogate schedule = {self.schedule!r}; allowed: {list(DELTA_SCHEDULES)}"
+            )
+        for k in ("delta_start", "delta_end"):
+            v = getattr(self, k)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"surrogate {k} = {v} must be finite and > 0 (units of s)")
+        if not 0 <= self.anneal <= 1:
+            raise ValueError(f"surrogate anneal = {self.anneal} must be in [0, 1] (a fraction)")
+        if reaching == "sign" and self.kind == "none":
+            raise ValueError(
+                "reaching = 'sign' with surrogate 'none': sgn(s) has a zero derivative almost "
+                "everywhere, so the gradient would ignore the switching term; use 'boundary'"
+            )
+        return self
+
+    def active(self, reaching: str) -> bool:
+        return reaching == "sign" and self.kind == "boundary"
+
+    def anneal_steps(self, steps: int) -> int:
+        return 0 if self.schedule == "constant" else int(round(self.anneal * steps))
+
+    def delta(self, step: int, steps: int) -> float:
+        """δ_t at optimiser step ``step`` of ``steps``."""
+        n = self.anneal_steps(steps)
+        if n == 0 or step >= n:
+            return self.delta_end
+        f = step / n
+        if self.schedule == "linear":
+            return self.delta_start + f * (self.delta_end - self.delta_start)
+        return self.delta_start * (self.delta_end / self.delta_start) ** f
+
+
+@dataclass
+class Problem:
+    """Everything a loss needs: the user's experiment and gains, the parametrisation, the loss,
+    the surrogate, and the training batch (with the experiment its samples run on)."""
+
+    experiment: Experiment  # the user's, law as chosen: used to evaluate
+    gains: Gains  # the initial (and reference) gains
+    param: Parametrization
+    loss: Loss
+    surrogate: Surrogate
+    batch: SampleBatch
+    batch_experiment: Experiment  # ``experiment`` on the batch's plant (e.g. Stribeck-wrapped)
+    train_periods: int | None = None
+
+    def __post_init__(self):
+        exp = self.experiment
+        if self.train_periods is not None and not 1 <= self.train_periods:
+            raise ValueError(f"train_periods = {self.train_periods} must be ≥ 1")
+        if "delta" in self.param.free and self.surrogate.active(exp.reaching):
+            raise ValueError(
+                "delta is free but the law is reaching = 'sign', where δ plays no part (the "
+                "surrogate's δ follows its schedule); free delta only with reaching = 'boundary'"
+            )
+        self.surrogate.validate(exp.reaching)
+        if self.loss.uses_simulation:
+            sim = self.loss.simulated.validate(exp.plant.n_dof, self.train_exp.periods)
+            self.loss = dataclasses.replace(self.loss, simulated=sim)
+        if self.loss.uses_bound:
+            self.loss.bound.validate()
+
+    @property
+    def uses_surrogate(self) -> bool:
+        """Whether training runs the boundary-layer surrogate (sign law and a simulated loss)."""
+        return self.loss.uses_simulation and self.surrogate.active(self.experiment.reaching)
+
+    @property
+    def train_exp(self) -> Experiment:
+        """The experiment the gradient runs: remat on, the surrogate law, train_periods."""
+        e = self.batch_experiment
+        kw = {"remat": True}
+        if self.train_periods is not None:
+            kw["periods"] = self.train_periods
+        if self.uses_surrogate:
+            kw["reaching"] = "boundary"
+        return dataclasses.replace(e, **kw)
+
+    def eval_exp(self, periods: int | None = None) -> Experiment:
+        """The user's experiment (the user's law) on the batch's plant, without remat."""
+        kw = {} if periods is None else {"periods": periods}
+        return dataclasses.replace(self.batch_experiment, **kw)
+
+    def theta0(self) -> dict:
+        return self.param.to_theta(self.gains, self.experiment.dtype)
+
+
+def loss_of_gains(
+    loss: Loss, exp: Experiment, gains: Gains, batch, *, reaching: str, sim_gains=None, obs=None
+):
+    """(loss, aux, observation) of ``gains``: the simulation runs ``exp`` with ``sim_gains``
+    (default ``gains``; the surrogate's δ goes there), the bound uses ``gains`` and the user's
+    law ``reaching``. observation is None for the bound alone, unless given as ``obs``."""
+    total, aux = 0.0, {}
+    if loss.uses_simulation:
+        g = gains if sim_gains is None else sim_gains
+        if obs is None:
+            obs = observe(exp, g, batch, loss.simulated.torque_stats)
+        v, a = simulated_loss(loss.simulated, obs)
+        total = total + (loss.weight_simulated if loss.kind == "mix" else 1.0) * v
+        aux.update({"simulated": v, **a})
+    if loss.uses_bound:
+        v, a = bound_loss(loss.bound, gains, reaching)
+        total = total + (loss.weight_bound if loss.kind == "mix" else 1.0) * v
+        aux.update({"bound_loss": v, **a})
+    return total, aux, obs
+
+
+def objective(problem: Problem, theta: dict, delta=None):
+    """(loss, aux) of θ as the optimiser sees it (the training experiment, δ_t = ``delta``)."""
+    gains = problem.param.to_gains(theta, problem.gains)
+    sim_gains = gains
+    if delta is not None and problem.uses_surrogate:
+        sim_gains = gains._replace(delta=jnp.full_like(gains.delta, delta))
+    value, aux, _ = loss_of_gains(
+        problem.loss,
+        problem.train_exp,
+        gains,
+        problem.batch,
+        reaching=problem.experiment.reaching,
+        sim_gains=sim_gains,
+    )
+    return value, aux
+
+
+class Evaluation(NamedTuple):
+    """A loss evaluated with the user's law; host values. metrics: per-sample, per-period."""
+
+    loss: float
+    aux: dict
+    metrics: Metrics  # leaves (B, P, n) NumPy; ee_max_error (B, P)
+    diverged: np.ndarray  # (B,) bool
+
+
+def evaluate(problem: Problem, gains: Gains, batch: SampleBatch | None = None, *, periods=None):
+    """The loss of ``gains`` with the user's own law (no surrogate) on ``batch`` (default: the
+    training batch) over ``periods`` (default: the user's experiment's); forward only. The
+    batch is simulated whatever the loss (the per-period errors are always reported)."""
+    batch = problem.batch if batch is None else batch
+    exp = problem.eval_exp(periods if periods is not None else problem.experiment.periods)
+    loss = problem.loss
+    if loss.uses_simulation and loss.simulated.last_periods > exp.periods:
+        raise ValueError(f"last_periods = {loss.simulated.last_periods} > {exp.periods} periods")
+    stats = loss.uses_simulation and loss.simulated.torque_stats
+    obs = observe(exp, gains, batch, stats)
+    value, aux, _ = loss_of_gains(
+        loss, exp, gains, batch, reaching=problem.experiment.reaching, obs=obs
+    )
+    metrics = Metrics(*(np.asarray(x) for x in obs.metrics))
+    return Evaluation(float(value), _host(aux), metrics, np.asarray(obs.diverged))
+
+
+def _host(aux: dict) -> dict:
+    return {k: np.asarray(v).item() for k, v in aux.items()}
+
+
+# --- the optimiser ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class OptimizerSpec:
+    """name: any optax optimiser taking ``learning_rate`` (``adam`` default); options: its other
+    keyword arguments as (name, value) pairs; schedule: ``constant``, ``cosine``,
+    ``exponential`` (to final_fraction·lr at the last step), ``warmup_cosine`` (warmup_steps);
+    clip_norm: clip the gradient's global norm (None: off); early stopping when the loss has
+    not fallen by the relative ``min_delta`` for ``patience`` steps (counted once the
+    surrogate's δ has stopped moving; None: off); NaN guard: a non-finite loss or gradient
+    undoes the last update and retries it scaled by ``backoff``, at most ``max_backoffs``
+    times in a row."""
+
+    name: str = "adam"
+    learning_rate: float = 0.05
+    options: tuple[tuple[str, Any], ...] = ()
+    schedule: str = "constant"
+    final_fraction: float = 0.1
+    warmup_steps: int = 0
+    clip_norm: float | None = 1.0
+    patience: int | None = 20
+    min_delta: float = 1e-3
+    backoff: float = 0.5
+    max_backoffs: int = 8
+
+    def validate(self) -> OptimizerSpec:
+        make = getattr(optax, self.name, None)
+        if not callable(make) or self.name.startswith("_"):
+            raise ValueError(f"optimizer {self.name!r} is not an optax function")
+        try:
+            params = inspect.signature(make).parameters
+        except (TypeError, ValueError):
+            params = {}
+        if "learning_rate" not in params:
+            raise ValueError(f"optax.{self.name} takes no learning_rate: not an optimiser")
+        bad = sorted(k for k, _ in self.options if k not in params or k == "learning_rate")
+        if bad:
+            allowed = sorted(k for k in params if k != "learning_rate")
+            raise ValueError(f"optax.{self.name} has no option(s) {bad}; allowed: {allowed}")
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"schedule = {self.schedule!r}; allowed: {list(SCHEDULES)}")
+        checks = [
+            (math.isfinite(self.learning_rate) and self.learning_rate > 0, "learning_rate > 0"),
+            (0 <= self.final_fraction <= 1, "final_fraction in [0, 1]"),
+            (self.warmup_steps >= 0, "warmup_steps ≥ 0"),
+            (self.clip_norm is None or self.clip_norm > 0, "clip_norm > 0"),
+            (self.patience is None or self.patience >= 1, "patience ≥ 1"),
+            (self.min_delta >= 0, "min_delta ≥ 0"),
+            (0 < self.backoff < 1, "backoff in (0, 1)"),
+            (self.max_backoffs >= 0, "max_backoffs ≥ 0"),
+        ]
+        for ok, rule in checks:
+            if not ok:
+                raise ValueError(f"optimizer: need {rule}")
+        return self
+
+    def schedule_fn(self, steps: int):
+        """The learning rate as a function of the step (an optax schedule or a float)."""
+        lr, n = self.learning_rate, max(steps, 1)
+        if self.schedule == "cosine":
+            return optax.cosine_decay_schedule(lr, n, alpha=self.final_fraction)
+        if self.schedule == "exponential":
+            return optax.exponential_decay(lr, n, max(self.final_fraction, 1e-12))
+        if self.schedule == "warmup_cosine":
+            n = max(n, self.warmup_steps + 1)
+            return optax.warmup_cosine_decay_schedule(
+                0.0, lr, self.warmup_steps, n, lr * self.final_fraction
+            )
+        return lr
+
+    def build(self, steps: int) -> optax.GradientTransformation:
+        """clip_by_global_norm (when on), then the named optimiser on the schedule."""
+        opt = getattr(optax, self.name)(learning_rate=self.schedule_fn(steps), **dict(self.options))
+        if self.clip_norm is None:
+            return opt
+        return optax.chain(optax.clip_by_global_norm(self.clip_norm), opt)
+
+    def learning_rate_at(self, step: int, steps: int) -> float:
+        lr = self.schedule_fn(steps)
+        return float(lr(step)) if callable(lr) else float(lr)
+
+
+class OptimizeResult(NamedTuple):
+    theta: dict  # the best accepted iterate (see ``optimize``)
+    history: list  # one dict per evaluation
+    status: str  # "completed" | "plateau" | "nan_guard"
+    wall_s: float
+
+
+def optimize(
+    value_and_grad: Callable,
+    theta0: dict,
+    spec: OptimizerSpec,
+    *,
+    steps: int,
+    plateau_start: int = 0,
+    select_from: int = 0,
+    callback: Callable[[dict], None] | None = None,
+    record: Callable[[dict, int], dict] | None = None,
+) -> OptimizeResult:
+    """The optax loop. value_and_grad(θ, step) -> (loss, aux, grad); ``steps`` evaluations.
+
+    NaN guard: when the loss or the gradient at θ is not finite, θ and the optimiser state go
+    back to the last accepted iterate and its update is applied again scaled by ``backoff``ⁿ
+    (n failures so far; the scale stays reduced afterwards), so no non-finite θ is ever kept;
+    after ``max_backoffs`` failures in a row the loop stops (status ``nan_guard``). A
+    non-finite loss at θ0 raises ``FloatingPointError``. Returns the accepted iterate with the
+    lowest loss among steps ≥ ``select_from`` (the losses before it, at other surrogate widths,
+    are not comparable), else the last accepted one. ``record(θ, step)`` adds fields (the gains)
+    to each accepted step's history entry; ``callback(entry)`` is called after each step.
+    """
+    if steps < 1:
+        raise ValueError(f"steps = {steps}: give a budget of at least 1 step")
+    spec.validate()
+    opt = spec.build(steps)
+    state = opt.init(theta0)
+    theta = theta0
+    prev = None  # (θ, state, grad) of the last accepted iterate
+    last_ok = theta0
+    scale, fails = 1.0, 0
+    best, since_best = math.inf, 0
+    best_sel = (math.inf, None)
+    history, status = [], "completed"
+    t0 = time.perf_counter()
+    for step in range(steps):
+        ts = time.perf_counter()
+        loss, aux, grad = value_and_grad(theta, step)
+        gnorm = float(optax.tree.norm(grad))
+        loss = float(loss)
+        ok = math.isfinite(loss) and math.isfinite(gnorm)
+        entry = {
+            "step": step,
+            "loss": loss if ok else None,
+            "grad_norm": gnorm if ok else None,
+            "accepted": ok,
+            "update_scale": scale,
+            "learning_rate": spec.learning_rate_at(step, steps) * scale,
+        }
+        if ok:
+            entry.update({k: _item(v) for k, v in aux.items()})
+            if record is not None:
+                entry.update(record(theta, step))
+        entry["wall_s"] = time.perf_counter() - ts
+        history.append(entry)
+        if callback is not None:
+            callback(entry)
+        if not ok:
+            if prev is None:
+                raise FloatingPointError(
+                    f"the loss or its gradient is not finite at the initial gains (loss {loss})"
+                )
+            fails += 1
+            if fails > spec.max_backoffs:
+                status = "nan_guard"
+                break
+            scale *= spec.backoff
+            theta, state, g_prev = prev
+            updates, state = opt.update(g_prev, state, theta)
+            theta = _step(theta, updates, scale)
+            continue
+        fails = 0
+        if step >= select_from and loss < best_sel[0]:
+            best_sel = (loss, theta)
+        last_ok = theta
+        prev = (theta, state, grad)
+        updates, state = opt.update(grad, state, theta)
+        theta = _step(theta, updates, scale)
+        if spec.patience is not None and step >= plateau_start:
+            if loss < best * (1 - spec.min_delta):
+                best, since_best = loss, 0
+            else:
+                since_best += 1
+                if since_best >= spec.patience:
+                    status = "plateau"
+                    break
+    chosen = best_sel[1] if best_sel[1] is not None else last_ok
+    return OptimizeResult(chosen, history, status, time.perf_counter() - t0)
+
+
+def _step(theta, updates, scale):
+    return optax.apply_updates(theta, jax.tree_util.tree_map(lambda u: scale * u, updates))
+
+
+def _item(v):
+    a = np.asarray(v)
+    return a.item() if a.ndim == 0 else a.tolist()
+
+
+def gains_record(gains: Gains) -> dict:
+    """{"gains": {name: per-joint list}} for a history entry."""
+    return {"gains": {k: np.asarray(v, np.float64).tolist() for k, v in gains._asdict().items()}}
+
+
+class TuneResult(NamedTuple):
+    gains: Gains  # the tuned gains (float64 NumPy leaves)
+    theta: dict
+    history: list
+    status: str
+    wall_s: float  # the optimiser loop and the selection
+    steps: int  # evaluations made
+    selected_step: int  # the step whose gains are returned
+
+
+def tune(
+    problem: Problem,
+    spec: OptimizerSpec,
+    *,
+    steps: int,
+    callback: Callable[[dict], None] | None = None,
+    select_every: int | None = 5,
+) -> TuneResult:
+    """Gradient descent on ``objective`` from the problem's gains, δ_t on the surrogate schedule.
+
+    Each step is one value-and-gradient of the loss over the whole training batch. Without a
+    surrogate the result is the accepted iterate with the lowest loss (see ``optimize``). With
+    the surrogate, a low surrogate loss need not mean a low loss under sgn (e.g. a large Q is
+    smooth under s/(|s|+δ) but switches ±Q under sgn), so the iterate returned is chosen by the
+    user's law on the training batch (never the held-out one) among: the initial gains, every
+    ``select_every``-th accepted step, the last accepted step and the surrogate's best (the
+    user's-law loss does not depend on δ_t, so every step is comparable); each costs one
+    forward pass, recorded as ``user_law_loss`` in its history entry (``select_every=None``:
+    keep the surrogate's best). Evaluate the result with ``evaluate`` before quoting numbers.
+    """
+    t0 = time.perf_counter()
+    sur = problem.surrogate
+    active = problem.uses_surrogate
+    n_anneal = sur.anneal_steps(steps) if active else 0
+    select_from = min(n_anneal, steps - 1)
+
+    def vg(theta, step):
+        delta = sur.delta(step, steps) if active else None
+        (loss, aux), grad = jax.value_and_grad(
+            lambda th: objective(problem, th, delta), has_aux=True
+        )(theta)
+        if delta is not None:
+            aux = {**aux, "delta_train": delta}
+        return loss, aux, grad
+
+    thetas = {}
+
+    def record(theta, step):
+        thetas[step] = theta
+        return gains_record(problem.param.to_gains(theta, problem.gains))
+
+    res = optimize(
+        vg,
+        problem.theta0(),
+        spec,
+        steps=steps,
+        plateau_start=n_anneal,
+        select_from=select_from,
+        callback=callback,
+        record=record,
+    )
+    theta = res.theta
+    chosen = next((k for k, v in thetas.items() if v is res.theta), 0)
+    if active and select_every is not None and thetas:
+        accepted = sorted(thetas)
+        candidates = {0, accepted[-1], chosen} | {k for k in accepted if k % select_every == 0}
+        exp = problem.eval_exp(problem.train_exp.periods)
+        best = (math.inf, chosen)
+        by_step = {h["step"]: h for h in res.history}
+        for k in sorted(candidates & set(thetas)):
+            gains = problem.param.to_gains(thetas[k], problem.gains)
+            value, _, _ = loss_of_gains(
+                problem.loss, exp, gains, problem.batch, reaching=problem.experiment.reaching
+            )
+            value = float(value)
+            by_step[k]["user_law_loss"] = value if math.isfinite(value) else None
+            if math.isfinite(value) and value < best[0]:
+                best = (value, k)
+        chosen = best[1]
+        theta = thetas[chosen]
+    gains = problem.param.to_gains(theta, problem.gains)
+    gains = Gains(*(np.asarray(g, np.float64) for g in gains))
+    wall = time.perf_counter() - t0
+    return TuneResult(gains, theta, res.history, res.status, wall, len(res.history), chosen)
+
+
+# --- the baseline ----------------------------------------------------------------------------
+
+
+class SearchResult(NamedTuple):
+    gains: Gains  # the best candidate (float64 NumPy leaves)
+    loss: float
+    history: list  # one dict per candidate: loss, best so far
+    wall_s: float
+
+
+def random_search(
+    problem: Problem,
+    *,
+    evaluations: int,
+    radius: float = 0.5,
+    seed: int = 0,
+    callback: Callable[[dict], None] | None = None,
+) -> SearchResult:
+    """Random search over the same parametrisation: θ = θ0 + radius·z, z ~ N(0, I), keeping the
+    best; candidate 0 is θ0 itself. Each candidate costs one forward pass of the loss over the
+    training batch with the user's own law (no surrogate is needed without gradients), on the
+    training horizon (``train_periods``)."""
+    if evaluations < 1:
+        raise ValueError(f"evaluations = {evaluations}: give at least 1")
+    if not (math.isfinite(radius) and radius > 0):
+        raise ValueError(f"radius = {radius} must be finite and > 0 (in θ units)")
+    theta0 = problem.theta0()
+    exp = problem.eval_exp(problem.train_exp.periods)
+    rng = np.random.default_rng(seed)
+    best = (math.inf, theta0)
+    history = []
+    t0 = time.perf_counter()
+    for i in range(evaluations):
+        ts = time.perf_counter()
+        if i == 0:
+            theta = theta0
+        else:
+            theta = {
+                k: v + jnp.asarray(radius * rng.standard_normal(v.shape), v.dtype)
+                for k, v in theta0.items()
+            }
+        gains = problem.param.to_gains(theta, problem.gains)
+        loss, _, _ = loss_of_gains(
+            problem.loss, exp, gains, problem.batch, reaching=problem.experiment.reaching
+        )
+        loss = float(loss)
+        if math.isfinite(loss) and loss < best[0]:
+            best = (loss, theta)
+        entry = {
+            "evaluation": i,
+            "loss": loss if math.isfinite(loss) else None,
+            "best": best[0] if math.isfinite(best[0]) else None,
+            "wall_s": time.perf_counter() - ts,
+        }
+        history.append(entry)
+        if callback is not None:
+            callback(entry)
+    gains = problem.param.to_gains(best[1], problem.gains)
+    gains = Gains(*(np.asarray(g, np.float64) for g in gains))
+    return SearchResult(gains, best[0], history, time.perf_counter() - t0)
