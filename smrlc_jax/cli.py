@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
+import os
 import sys
 import tempfile
 import time
@@ -158,12 +160,15 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, UsageError, OutputExistsError) as err:
         print(f"smrlc {args.command}: error: {err}", file=sys.stderr)
         return 2
-    except (PermissionError, IsADirectoryError, NotADirectoryError) as err:
+    except (PermissionError, IsADirectoryError, NotADirectoryError, FileExistsError) as err:
         print(f"smrlc {args.command}: error: cannot write output: {err}", file=sys.stderr)
         return 2
     except OSError as err:
-        if getattr(err, "errno", None) == 28:
+        if err.errno in (errno.ENOSPC, errno.EDQUOT):
             print(f"smrlc {args.command}: error: disk full while writing: {err}", file=sys.stderr)
+            return 2
+        if err.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
+            print(f"smrlc {args.command}: error: cannot write output: {err}", file=sys.stderr)
             return 2
         return _internal(args, err)
     except KeyboardInterrupt:
@@ -174,10 +179,16 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _internal(args, err) -> int:
-    log = Path(tempfile.gettempdir()) / "smrlc-error.log"
-    log.write_text(traceback.format_exc())
+    text = traceback.format_exc()
+    try:  # one log per failure: concurrent runs do not overwrite each other's
+        fd, log = tempfile.mkstemp(prefix="smrlc-error-", suffix=".log")
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        where = f"traceback in {log}"
+    except OSError as log_err:
+        where = f"no log written: {log_err}"
     print(
-        f"smrlc {args.command}: internal error: {type(err).__name__}: {err} (traceback in {log})",
+        f"smrlc {args.command}: internal error: {type(err).__name__}: {err} ({where})",
         file=sys.stderr,
     )
     return 1

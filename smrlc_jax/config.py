@@ -135,6 +135,10 @@ def _params_from(section: str, table: dict, defaults) -> Any:
             raise ConfigError(f"[{section}].{k} = {table[k]!r} must be finite")
         if np.any(v < 0):
             raise ConfigError(f"[{section}].{k} = {table[k]!r} must be ≥ 0")
+        if k == "v_s" and np.any(v <= 0):
+            raise ConfigError(
+                f"[{section}].{k} = {table[k]!r} must be > 0 (the speed of the tanh in the friction)"
+            )
         out[k] = v
     return type(defaults)(**out)
 
@@ -146,14 +150,21 @@ def _path_from(table: dict):
     cls = traj.TRAJECTORIES[kind]
     names = {f.name for f in dataclasses.fields(cls)}
     _check_keys("trajectory", t, names)
+    vectors = {f.name for f in dataclasses.fields(cls) if str(f.type).startswith("tuple")}
     kw = {}
     for k, v in t.items():
-        if isinstance(v, list):
+        if k in vectors:
+            if not isinstance(v, list):
+                raise ConfigError(f"[trajectory].{k} = {v!r} must be a list of numbers")
             kw[k] = tuple(_num("trajectory", k, x) for x in v)
-        elif isinstance(v, str):
+        elif k == "plane":
             kw[k] = v
         else:
             kw[k] = _num("trajectory", k, v, positive=k in ("T", "radius", "side", "v_max"))
+    if "center" in kw and len(kw["center"]) != 3:
+        raise ConfigError(
+            f"[trajectory].center has {len(kw['center'])} entries; give 3 (x, y, z in m)"
+        )
     path = cls(**kw)
     try:
         path.validate()
@@ -165,7 +176,12 @@ def _path_from(table: dict):
 def from_dict(raw: dict, name: str = "config") -> Config:
     """Validate a config dict (as read from TOML) and build the ``Config``."""
     raw = copy.deepcopy(raw)
-    _check_keys("config", raw, set(SECTIONS))
+    unknown = sorted(set(raw) - set(SECTIONS))
+    if unknown:
+        raise ConfigError(
+            f"unknown section(s) {', '.join(f'[{s}]' for s in unknown)}; "
+            f"allowed: {sorted(SECTIONS)}"
+        )
     for sec, allowed in SECTIONS.items():
         if sec in raw and not isinstance(raw[sec], dict):
             raise ConfigError(f"[{sec}] must be a table")
@@ -187,6 +203,10 @@ def from_dict(raw: dict, name: str = "config") -> Config:
         raise ConfigError(
             f"[timing].a = {a} does not divide the {S} steps per period; choose a divisor of {S}"
         )
+    try:
+        traj.reference(path, plant, dt)  # cached: simulate reuses it
+    except ValueError as err:
+        raise ConfigError(f"[trajectory]: {err}") from None
     N = _num("learning", "N", lr.get("N", 100), integer=True)
     if N < 2:
         raise ConfigError(f"[learning].N = {N} must be ≥ 2 (number of shape functions)")
@@ -215,6 +235,10 @@ def from_dict(raw: dict, name: str = "config") -> Config:
         n_harmonics=_num(
             "learning", "n_harmonics", lr.get("n_harmonics", 20), positive=True, integer=True
         ),
+        **{
+            k: _num("learning", k, lr.get(k, 0.0), nonneg=True)
+            for k in ("leakage", "dead_zone", "projection", "lowpass_hz")
+        },
     )
     from smrlc_jax.control.feedback import CONTROLLERS, SMC_SCALINGS
     from smrlc_jax.control.sliding import REACHING
@@ -282,6 +306,8 @@ def from_dict(raw: dict, name: str = "config") -> Config:
     dist = _disturbance_from(raw.get("disturbance", {}), n)
     seed = _num("experiment", "seed", ex.get("seed", 0), nonneg=True, integer=True)
     cfg_name = ex.get("name", name)
+    if not isinstance(cfg_name, str) or not cfg_name or "/" in cfg_name:
+        raise ConfigError(f"[experiment].name = {cfg_name!r} must be a non-empty name without '/'")
 
     resolved = {
         "experiment": {
@@ -343,8 +369,16 @@ def _disturbance_from(table: dict, n: int) -> Disturbance | None:
     if not table:
         return None
     out = {}
+    vectors = ("q0_offset", "torque_noise_std", "meas_noise_std", "quantization")
     for k, v in table.items():
-        arr = np.asarray(v, dtype=np.float64)
+        try:
+            if any(isinstance(x, str | bool) for x in np.ravel(np.asarray(v, dtype=object))):
+                raise ValueError(v)
+            arr = np.asarray(v, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ConfigError(
+                f"[disturbance].{k} = {v!r} must be a number or a list of numbers"
+            ) from None
         if not np.all(np.isfinite(arr)):
             raise ConfigError(f"[disturbance].{k} = {v!r} must be finite")
         if k in ("torque_noise_std", "meas_noise_std", "quantization") and np.any(arr < 0):
@@ -352,6 +386,13 @@ def _disturbance_from(table: dict, n: int) -> Disturbance | None:
         per_joint = k not in ("step_times",)
         if per_joint and arr.shape[-1:] != (n,):
             raise ConfigError(f"[disturbance].{k} must have {n} entries per row (one per joint)")
+        if k in vectors and arr.shape != (n,):
+            raise ConfigError(f"[disturbance].{k} must have shape [{n}] (one value per joint)")
+        if k == "quantization" and np.any(arr <= 0):
+            raise ConfigError(
+                f"[disturbance].quantization = {v!r} must be > 0 "
+                "(an encoder step; leave the key out for none)"
+            )
         out[k] = arr
     pairs = [("periodic_cos", "periodic_sin"), ("step_times", "step_torques")]
     for x, y in pairs:

@@ -97,6 +97,8 @@ def write_json(path: str | Path, obj) -> Path:
 def check_writable(path: str | Path, *, force: bool, is_dir: bool = False) -> Path:
     """Refuse to replace existing results unless ``force``; check the folder can be written."""
     path = Path(path)
+    if not is_dir and path.is_dir():
+        raise IsADirectoryError(f"{str(path)!r} is a folder; give a file name for the results")
     if path.exists():
         if is_dir and path.is_dir() and any(path.iterdir()) and not force:
             raise OutputExistsError(
@@ -105,6 +107,11 @@ def check_writable(path: str | Path, *, force: bool, is_dir: bool = False) -> Pa
         if not is_dir and not force:
             raise OutputExistsError(f"output file {str(path)!r} exists; pass --force to replace it")
     target = path if is_dir else path.parent
+    for p in (target, *target.parents):  # the nearest existing folder must be one
+        if p.exists():
+            if not p.is_dir():
+                raise NotADirectoryError(f"{str(p)!r} is a file, not a folder")
+            break
     target.mkdir(parents=True, exist_ok=True)
     if not os.access(target, os.W_OK):
         raise PermissionError(f"cannot write to {str(target)!r}")

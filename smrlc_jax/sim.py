@@ -264,7 +264,7 @@ def simulate(
 
     def measure(q, noise):
         qm = q
-        if dist.meas_noise_std is not None:
+        if dist.meas_noise_std is not None and noise is not None:
             qm = qm + dist.meas_noise_std * noise
         if dist.quantization is not None:
             qm = jnp.round(qm / dist.quantization) * dist.quantization

@@ -81,12 +81,6 @@ def test_noise_disturbance_same_key_bit_identical_other_key_differs():
     assert not np.array_equal(a["rms_s"], c["rms_s"])
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=TypeError,
-    reason="sim.py, simulate: measure(q0, None) multiplies meas_noise_std by None (the initial "
-    "e(0) is measured without a noise sample); see issue 10's notes",
-)
 def test_measurement_noise_same_key_bit_identical():
     cfg = small_config(disturbance={**NOISE, "meas_noise_std": [1e-5, 1e-5, 1e-5]})
     a, b = _metrics(_run(cfg, key=7)), _metrics(_run(cfg, key=7))

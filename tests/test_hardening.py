@@ -128,11 +128,6 @@ def test_full_disk_keeps_the_older_file(small_toml, tmp_path, capsys, monkeypatc
     assert _leftovers(tmp_path) == []
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="results.check_writable: a path under a file raises FileExistsError, which "
-    "cli.main treats as an internal error (exit 1); see issue 10's notes",
-)
 def test_output_under_a_file_exits_2(small_toml, tmp_path, capsys):
     """Also a row of docs/inputs.md; here with a config that would otherwise run."""
     (tmp_path / "afile").write_text("x")
@@ -164,11 +159,6 @@ def test_permission_denied_at_write_exits_2(small_toml, tmp_path, capsys, monkey
     assert "cannot write output" in _one_line(capsys.readouterr().err)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="cli.main: OSError(EROFS) (read-only file system) is treated as an internal error, "
-    "exit 1; see issue 10's notes for the fix",
-)
 def test_read_only_file_system_exits_2(small_toml, tmp_path, capsys, monkeypatch):
     def mkstemp(*a, **k):
         raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(tmp_path))
@@ -199,11 +189,6 @@ def test_internal_error_exits_1_with_a_log(small_toml, tmp_path, capsys, monkeyp
     assert not out.exists()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="cli._internal writes the log without a guard: when the temp folder cannot be "
-    "written, its own OSError escapes main with a traceback; see issue 10's notes",
-)
 def test_internal_error_when_no_log_can_be_written(small_toml, tmp_path, capsys, monkeypatch):
     import smrlc_jax.sim as sim
 
@@ -225,11 +210,6 @@ def test_existing_results_need_force(small_toml, tmp_path, capsys):
 # --- robust learning options and the torque limit -------------------------------------------
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="config.from_dict accepts [learning].leakage, dead_zone, projection, lowpass_hz but "
-    "never passes them to LearningLaw (they are silently off); see issue 10's notes",
-)
 def test_robust_learning_options_reach_the_law():
     opts = {"leakage": 1e-3, "dead_zone": 0.01, "projection": 150.0, "lowpass_hz": 2.0}
     cfg = small_config(learning=opts)

@@ -44,11 +44,6 @@ def test_long_horizon_shortened_without_measurement_noise():
     _check(out, variants)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=TypeError,
-    reason="sim.py cannot simulate measurement noise yet (measure(q0, None)); see issue 10",
-)
 def test_long_horizon_shortened_with_measurement_noise():
     out = lh.long_horizon(periods=PERIODS, seeds=2, variants=("plain", "leakage"))
     _check(out, ("plain", "leakage"))
