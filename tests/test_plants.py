@@ -87,10 +87,12 @@ def test_integrators_converge_to_each_other():
     q0, qd0, u = jnp.array([0.2, 0.5]), jnp.array([0.0, 0.0]), jnp.array([1.0, 0.2])
 
     def run(method, substeps):
-        q, qd = q0, qd0
-        for _ in range(50):
-            q, qd = step(PLANAR2, p, q, qd, u, 0.002, substeps, method)
-        return np.asarray(q)
+        def roll(q, qd):
+            for _ in range(50):
+                q, qd = step(PLANAR2, p, q, qd, u, 0.002, substeps, method)
+            return q
+
+        return np.asarray(jax.jit(roll)(q0, qd0))
 
     ref = run("rk4", 8)
     err_euler_1 = np.abs(run("semi_implicit_euler", 1) - ref).max()

@@ -91,12 +91,14 @@ def test_matches_numpy_reference_float64(controller, law, extra):
     )
 
 
-def test_jit_equals_no_jit(small):
-    r1 = _run(small)
+def test_jit_equals_no_jit():
+    """One 1 s period at 500 Hz (500 steps), compiled and run op by op."""
+    tiny = small_config(experiment={"periods": 1}, trajectory={"T": 1.0, "v_max": 0.8})
+    r1 = _run(tiny)
     with jax.disable_jit():
-        exp = dataclasses.replace(small.experiment, periods=1)
-        r2 = simulate(exp, small.gains, small.plant_params, small.nominal_params)
-    np.testing.assert_allclose(r1.metrics.max_abs_error[0], r2.metrics.max_abs_error[0], rtol=1e-5)
+        r2 = simulate(tiny.experiment, tiny.gains, tiny.plant_params, tiny.nominal_params)
+    # float32: XLA fuses the compiled loop differently (FMA); allow 4 ulps of θ ≈ 1.3 rad
+    np.testing.assert_allclose(r1.metrics.max_abs_error, r2.metrics.max_abs_error, rtol=1e-5, atol=5e-7)
 
 
 def test_vmap_equals_loop(small):
