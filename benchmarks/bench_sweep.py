@@ -6,12 +6,14 @@
     python -m benchmarks.bench_sweep --batches 4096,16384 --full   # on a GPU
 
 The workload is a sweep config (default ``data/sweeps/rtz_circle_mc.toml``: the paper's
-circle, every disturbance and mismatch model on). For each batch (= samples per compiled call,
-rounded up to whole ``montecarlo.GROUP``s per device) the program is compiled once (``compile_s``), then
-run ``--repeats`` times on fresh samples; the best run gives samples/s and rollout-steps/s
-(samples × Δt-steps / wall time). ``--full`` runs the configured sweep end to end (all samples,
-all periods, every grid point) and reports its wall time with compile apart. The machine's load
-average is recorded: the 2-core CPU of the project is shared, and its timings are noisy.
+circle, every disturbance and mismatch model on). For each batch (samples per compiled call,
+rounded up to whole ``montecarlo.GROUP``s per device) the program is compiled once
+(``compile_s``), then run ``--repeats`` times on fresh samples; the best run gives samples/s and
+rollout-steps/s (samples × Δt-steps / wall time), and rollout-steps per CPU-second of the
+process (robust to other load on the machine; an idle machine gives wall ≈ CPU time / cores
+used). ``--full`` runs the configured sweep end to end (all samples, all periods, every grid
+point) and reports its wall time with compile apart. The machine's load average is recorded:
+the 2-core CPU of the project is shared, and its timings are noisy.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--periods", type=int, default=1, help="periods in the batch scan (default 1)")
     ap.add_argument("--batches", default="16,64,256,512,1024", help="comma-separated batch sizes")
     ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--group", type=int, default=None, help="samples vmapped together")
     ap.add_argument("--cpu-devices", type=int, default=None, help="default: one per core")
     ap.add_argument("--full", action="store_true", help="also run the configured sweep")
     ap.add_argument("--dtype", choices=["float32", "float64"], default=None)
@@ -59,36 +62,42 @@ def main(argv: list[str] | None = None) -> int:
     exp = scan_cfg.base.experiment
     b = scan_cfg.base
     dev = jax.devices()[0]
+    load_before = _load()
     rows = []
     for batch in [int(x) for x in args.batches.split(",")]:
         t0 = time.perf_counter()
         runner = mc.Runner(
             exp, scan_cfg.spec, mc._as_arrays((b.gains, mc.Amplitudes(), b.plant_params,
                                                b.nominal_params, jax.random.key(0)), exp.dtype),
-            chunk=batch,
+            chunk=batch, group=args.group,
         )  # fmt: skip
         compile_s = time.perf_counter() - t0
         steps = exp.periods * exp.steps_per_period
-        best = np.inf
+        best, best_cpu = np.inf, np.inf
         for r in range(args.repeats + 1):  # the first call also moves data: not timed
             seed = r
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             next(mc.iter_chunks(runner, b.gains, b.plant_params, b.nominal_params,
                                 n_samples=runner.chunk, seed=seed))  # fmt: skip
             if r:
                 best = min(best, time.perf_counter() - t0)
+                best_cpu = min(best_cpu, time.process_time() - c0)
         row = {
             "batch": runner.chunk,
+            "group": runner.group,
             "compile_s": round(compile_s, 2),
             "run_s": round(best, 4),
+            "cpu_s": round(best_cpu, 4),
             "samples_per_s": runner.chunk / best,
             "rollout_steps_per_s": runner.chunk * steps / best,
+            "rollout_steps_per_cpu_s": runner.chunk * steps / best_cpu,
         }
         rows.append(row)
         _log(
             f"batch {row['batch']:>6}: compile {compile_s:6.1f} s, run {best:7.3f} s, "
             f"{row['samples_per_s']:9.3g} samples/s ({exp.periods} period(s)), "
-            f"{row['rollout_steps_per_s']:9.3g} rollout-steps/s"
+            f"{row['rollout_steps_per_s']:9.3g} rollout-steps/s "
+            f"({row['rollout_steps_per_cpu_s']:.3g} per CPU-second)"
         )
     out = {
         "workload": str(path),
@@ -98,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
         "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
         "devices": jax.device_count(),
         "group": mc.GROUP,
-        "load_average_before": _load(),
+        "load_average_before": load_before,
         "jax": jax.__version__,
         "host": platform.node(),
         "batch_scan": rows,

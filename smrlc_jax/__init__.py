@@ -5,8 +5,9 @@ __version__ = "0.1.0"
 
 from smrlc_jax.config import Config, ConfigError, load  # noqa: E402
 from smrlc_jax.control.learning import LearningLaw  # noqa: E402
-from smrlc_jax.disturbance import Disturbance  # noqa: E402
+from smrlc_jax.disturbance import Disturbance, MonteCarloSpec, sample, spec_from_dict  # noqa: E402
 from smrlc_jax.gains import Gains, make_gains  # noqa: E402
+from smrlc_jax.montecarlo import run_batch  # noqa: E402
 from smrlc_jax.plants import PLANAR2, PLANTS, RTZ, Plant, lagrangian_plant  # noqa: E402
 from smrlc_jax.sim import Experiment, Metrics, SimResult, Trace, simulate, simulate_jit  # noqa: E402
 from smrlc_jax.trajectory import Circle, JointCosine, Square, reference  # noqa: E402
@@ -21,6 +22,7 @@ __all__ = [
     "JointCosine",
     "LearningLaw",
     "Metrics",
+    "MonteCarloSpec",
     "PLANAR2",
     "PLANTS",
     "Plant",
@@ -32,6 +34,9 @@ __all__ = [
     "load",
     "make_gains",
     "reference",
+    "run_batch",
+    "sample",
     "simulate",
     "simulate_jit",
+    "spec_from_dict",
 ]

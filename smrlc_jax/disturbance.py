@@ -13,6 +13,18 @@ loop). Shapes for n joints:
 - ``quantization`` (n,): encoder resolution; the measurement is rounded to multiples of it.
 
 Random draws come from the ``key`` given to ``simulate``.
+
+The second half of this module samples them: a ``MonteCarloSpec`` (parsed from a sweep
+config's ``[montecarlo]`` table by ``spec_from_dict``) holds a distribution for every model a
+user switches on (plant and nominal-model mismatch, payload, a Stribeck friction peak, repeating
+and non-repeating torque disturbances, sensor effects, initial-state offset); ``sample_one``
+draws one (true plant parameters, nominal parameters, ``Disturbance``) triple from one key, and
+``sample`` a batch of them from ``fold_in(key, index)``. ``smrlc_jax.montecarlo`` runs them.
+
+What is band-limited here: the torque noise held for ``hold`` seconds (a piecewise-constant
+process realised as torque steps, spectrum sinc²(f·hold), first null at 1/hold) is; the white
+``torque_noise_std`` (a new draw every Δt, flat up to the Nyquist frequency 1/(2Δt)) is not.
+A smoother low-pass noise needs a filter state in the closed loop (not in ``simulate`` yet).
 """
 
 from __future__ import annotations

@@ -1,17 +1,23 @@
 """Batched Monte-Carlo runs: ``simulate`` vmapped over samples, in chunks, sharded over devices.
 
-One program per (experiment, spec structure, chunk size, devices): a chunk of sample indices goes in, the
-per-sample ``Metrics`` and ``diverged`` flags come out. Inside it each device vmaps
-``simulate`` over its share of the chunk (``shard_map`` over a 1-D mesh ``("samples",)``); each
-sample draws its parameters and disturbance from ``fold_in(key, index)``, so a sample's result
-depends on its index and the seed only, not on the chunk size or the device count.
+One compiled program per (experiment, spec structure, chunk size, devices): a chunk of sample
+indices goes in, the per-sample ``Metrics`` and ``diverged`` flags come out. The sample axis is
+split over a 1-D mesh ``("samples",)`` of all devices (``shard_map``); each device runs its share
+as a loop over groups of ``GROUP`` samples, vmapping ``simulate`` within a group. Each sample
+draws its parameters and disturbance from ``fold_in(key, index)``, so its result depends on its
+index and the seed only, bit for bit, not on the chunk size or the device count (tested with 8
+forced CPU devices). The distributions' parameters enter as arguments, not constants (see
+``disturbance``).
 
 Chunks keep memory bounded: only the current chunk's carries live on the devices, and only
-metrics (no traces) come back. The same code runs on one CPU, one GPU and N devices of one host;
-for several hosts, start every process with ``jax.distributed.initialize()``: ``jax.devices()``
-then lists all hosts' devices, the mesh spans them, and each host feeds the same index chunk
-(the program is SPMD); results come back with ``jax.experimental.multihost_utils
-.process_allgather``. That path is not exercised by the tests.
+metrics (no traces) come back. The same code runs on one CPU, one GPU and N devices of one host.
+
+Several hosts (not implemented, the path when one machine is not enough): start every process
+with ``jax.distributed.initialize()``; ``jax.devices()`` then lists every host's devices and the
+same mesh and program apply unchanged (SPMD). Two host-side lines of ``Runner.__call__`` change:
+the index chunk must become a global array (``jax.make_array_from_process_local_data``, each
+host giving its own devices' indices) instead of ``jax.device_put``, and the outputs must be
+gathered (``jax.experimental.multihost_utils.process_allgather``) instead of ``device_get``.
 """
 
 from __future__ import annotations
@@ -51,8 +57,9 @@ GROUP = {"cpu": 128, "gpu": 4096, "tpu": 4096}
 groups of exactly this many samples (``lax.map`` of a vmap), so every sample is computed by the
 same compiled group body whatever the chunk size or device count, and its result is the same
 bits (tested). A plain vmap over the whole share is not: XLA vectorises the batch axis by shape
-(16 float32 lanes with AVX-512 on this CPU), and batches of 16 and 48 rounded some lanes
-differently in the last bit, which the sign of the reaching law then amplifies. On the CPU,
+(16 float32 lanes with AVX-512 on this CPU), and batches of 16 and 48 rounded some samples
+differently in the last bit, which the sign of the reaching law then amplifies. Results do
+depend on the group size (in the last bits); compare runs made with the same one. On the CPU,
 throughput stops growing near 128 samples (benchmarks/RESULTS.md); on an accelerator the group
 is its parallelism and wants to be large."""
 
@@ -74,9 +81,12 @@ def mesh_for(devices=None) -> Mesh:
 
 
 def run_experiment(exp: Experiment, spec: MonteCarloSpec) -> Experiment:
-    """``exp`` on the plant the samples need (Stribeck-wrapped when the spec has that term)."""
+    """``exp`` as the samples run it: on the plant they need (Stribeck-wrapped when the spec has
+    that term) and without full-rate traces (only metrics come back)."""
     plant = plant_for(spec, exp.plant)
-    return exp if plant is exp.plant else replace(exp, plant=plant)
+    if plant is exp.plant and not exp.trace:
+        return exp
+    return replace(exp, plant=plant, trace=False)
 
 
 def _one(exp, spec, gains, amplitudes, plant_params, nominal_params, key, index):
@@ -90,7 +100,13 @@ def _one(exp, spec, gains, amplitudes, plant_params, nominal_params, key, index)
 def _program(exp, mesh, group, spec, gains, amplitudes, plant_params, nominal_params, key, indices):
     def local(spec, gains, amplitudes, plant_params, nominal_params, key, indices):
         one = lambda i: _one(exp, spec, gains, amplitudes, plant_params, nominal_params, key, i)
-        out = jax.lax.map(jax.vmap(one), indices.reshape(-1, group))
+        run_group = jax.vmap(one)
+        groups = indices.reshape(-1, group)
+        shapes = jax.eval_shape(run_group, groups[0])
+        zeros = lambda g: jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+        # Padding indices are −1 and come last: a group of padding only is skipped.
+        body = lambda g: jax.lax.cond(g[0] >= 0, lambda g: run_group(jnp.maximum(g, 0)), zeros, g)
+        out = jax.lax.map(body, groups)
         return jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), out)
 
     rep = P()
@@ -136,9 +152,11 @@ class Runner:
     """The compiled chunk program for one experiment, spec, chunk size and device set.
 
     ``chunk`` is rounded up to a multiple of ``group`` (default ``GROUP`` of the platform) ×
-    the device count; the padding samples are computed and dropped. ``compile_s`` is the compile time (≈ 0 when this process has
-    compiled the same program before); ``bytes_per_chunk`` is XLA's estimate of the device
-    memory one chunk needs (None if unknown).
+    the device count; padding fills the last groups (computed and dropped; a group of padding
+    only is skipped). ``compile_s`` is the compile time (≈ 0 when this process has compiled
+    the same program before); ``bytes_per_chunk`` is XLA's estimate of the device memory one
+    chunk needs (None if unknown). example_args: (gains, amplitudes, plant_params,
+    nominal_params, key), arrays of the experiment's dtype (``_as_arrays``), for the shapes.
     """
 
     def __init__(
@@ -176,7 +194,7 @@ class Runner:
         m = indices.size
         if not 0 < m <= self.chunk:
             raise ValueError(f"{m} indices for a chunk of {self.chunk}")
-        padded = np.concatenate([indices, np.full(self.chunk - m, indices[-1])]).astype(np.int32)
+        padded = np.concatenate([indices, np.full(self.chunk - m, -1)]).astype(np.int32)
         idx = jax.device_put(padded, self._sharding)
         args = (self.spec, gains, amplitudes, plant_params, nominal_params, key, idx)
         metrics, diverged = self._compiled(*args)
@@ -239,7 +257,7 @@ def make_runner(
     if given or runner.bytes_per_chunk is None:
         return runner
     free = free_memory_bytes(runner.mesh.devices.flat[0])
-    budget = None if free is None else MEMORY_FRACTION * free * runner.n_devices
+    budget = None if free is None else MEMORY_FRACTION * free  # both per device
     if budget is not None and runner.bytes_per_chunk > budget:
         unit = runner.group * runner.n_devices
         fit = int(runner.chunk * budget / runner.bytes_per_chunk) // unit * unit

@@ -65,10 +65,10 @@ def heatmap(summary: dict, *, stat: str = "p95", period: int = -1) -> Figure | N
         return None
     names = [a["name"] for a in summary["grid"]["axes"]]
     i0, i1 = (names.index(a["name"]) for a in axes)
-    key, unit, f = (
-        ("ee_max_error_mm", "mm", 1.0)
+    key, label = (
+        ("ee_max_error_mm", "end-effector max error [mm]")
         if "ee_max_error_mm" in summary["points"][0]
-        else ("joint_error_norm", "", 1.0)
+        else ("joint_error_norm", "‖max |e_i|‖₂ over joints (rad, m)")
     )
     Z = np.full((len(axes[0]["values"]), len(axes[1]["values"])), np.nan)
     D = np.zeros_like(Z, dtype=int)
@@ -76,12 +76,12 @@ def heatmap(summary: dict, *, stat: str = "p95", period: int = -1) -> Figure | N
         st = p[key]
         r, c = p["index"][i0], p["index"][i1]
         if st.get(stat) is not None:
-            Z[r, c] = f * st[stat][period]
+            Z[r, c] = st[stat][period]
         D[r, c] = st["diverged"]
     fig = Figure(figsize=(1.2 * Z.shape[1] + 3, 1.0 * Z.shape[0] + 2), layout="constrained")
     ax = fig.subplots()
     im = ax.imshow(Z, origin="lower", aspect="auto", cmap="viridis")
-    fig.colorbar(im, ax=ax, label=f"{stat} {key} {unit}".strip())
+    fig.colorbar(im, ax=ax, label=f"{stat} {label}")
     ax.set_xticks(range(Z.shape[1]), [f"{v:g}" for v in axes[1]["values"]])
     ax.set_yticks(range(Z.shape[0]), [f"{v:g}" for v in axes[0]["values"]])
     ax.set_xlabel(axes[1]["name"])

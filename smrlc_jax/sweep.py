@@ -355,8 +355,9 @@ def sampled_parameters(cfg: SweepConfig) -> dict[str, np.ndarray]:
     out = {}
     for group, params in (("plant", plant), ("nominal", nominal)):
         if isinstance(params, disturbance.StribeckParams):
-            out[f"{group}/stribeck_ratio"] = params.ratio
-            out[f"{group}/stribeck_speed"] = params.speed
+            if group == "plant":  # the nominal model has no Stribeck term
+                out["plant/stribeck_ratio"] = params.ratio
+                out["plant/stribeck_speed"] = params.speed
             params = params.base
         touched = {p.name for p in getattr(cfg.spec, group)}
         if group == "plant" and cfg.spec.payload_field:

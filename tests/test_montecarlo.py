@@ -16,11 +16,11 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from conftest import small_config
 
 from smrlc_jax import disturbance as D
 from smrlc_jax import montecarlo as mc
 from smrlc_jax.sim import simulate_jit
+from tests.conftest import small_config
 
 N = 200  # two chunks of 128 (the second one padded), or one of 256
 SEED = 7
@@ -37,15 +37,16 @@ SPEC = {
     "periodic": {"harmonics": 2, "amplitude": {"dist": "uniform", "low": 0, "high": [0.5, 5, 5]}},
     "torque_noise": {"std": [0.1, 1.0, 1.0]},
     "steps": {"count": 2, "torque": {"dist": "normal", "mean": 0.0, "std": [0.5, 5.0, 5.0]}},
+    "meas_noise": [1e-5, 1e-6, 1e-6],
 }
 
 _CHILD = """
 import sys
 import numpy as np
-sys.path.insert(0, {tests!r})
+sys.path.insert(0, {root!r})
 import jax
 assert jax.device_count() == 8, jax.devices()
-from test_montecarlo import setup
+from tests.test_montecarlo import setup
 from smrlc_jax import montecarlo as mc
 cfg, spec = setup()
 b = mc.run_batch(cfg.experiment, cfg.gains, cfg.plant_params, cfg.nominal_params, spec,
@@ -100,8 +101,8 @@ def sharded(tmp_path_factory):
     """The 8-device run, started at once in a subprocess (the device flag must precede jax's
     start) so that it overlaps the other tests; the fixture returns (process, output path)."""
     out = tmp_path_factory.mktemp("sharded") / "sharded.npz"
-    tests = str(Path(__file__).resolve().parent)
-    code = _CHILD.format(tests=tests, n=N, seed=SEED, out=str(out))
+    root = str(Path(__file__).resolve().parents[1])
+    code = _CHILD.format(root=root, n=N, seed=SEED, out=str(out))
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8")
     proc = subprocess.Popen(
         [sys.executable, "-c", textwrap.dedent(code)],
@@ -216,12 +217,17 @@ def test_diverged_samples_are_flagged(setting):
     assert batch.diverged.all()
 
 
-@pytest.mark.xfail(raises=TypeError, reason="sim.py: measure(q0, None) multiplies by None")
-def test_measurement_noise_runs(setting):
-    cfg, _ = setting
-    exp = cfg.experiment
-    spec = D.spec_from_dict({"meas_noise": [1e-5, 1e-6, 1e-6]}, plant=exp.plant, horizon=exp.T)
-    _run(cfg, spec, n_samples=4, chunk=4)
+def test_chunk_derived_from_memory(setting, chunked, monkeypatch):
+    """Without a chunk: as many samples as ``default_chunk`` allows, fewer when XLA's memory
+    estimate of the program exceeds the free memory (here: none free, one group left)."""
+    cfg, spec = setting
+    make = lambda: mc.make_runner(
+        cfg.experiment, spec, cfg.gains, cfg.plant_params, cfg.nominal_params, n_samples=N
+    )
+    unit = mc.GROUP["cpu"] * jax.device_count()
+    assert make().chunk == -(-mc.default_chunk(N) // unit) * unit  # 256 on one device
+    monkeypatch.setattr(mc, "free_memory_bytes", lambda device: 0)
+    assert make().chunk == unit
 
 
 def test_bad_arguments(setting):

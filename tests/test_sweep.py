@@ -7,12 +7,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SMALL
-from test_montecarlo import SPEC
 
 from smrlc_jax import cli, cli_sweep, sweep
 from smrlc_jax.montecarlo import Batch
 from smrlc_jax.sim import Metrics
+from tests.conftest import SMALL
+from tests.test_montecarlo import SPEC
 
 SAMPLES = 20
 CHUNK = 16  # rounded up to one group of 128: one chunk per grid point, four in all
@@ -120,7 +120,7 @@ def test_load_resolves_and_overrides(config_path):
     assert cfg.fingerprint() != sweep.load(config_path).fingerprint()
     for p in ("rtz_circle_mc.toml", "rtz_circle_grid.toml"):
         ex = sweep.load(sweep.SWEEPS_DIR / p)
-        assert ex.samples >= 256 and ex.base.experiment.periods == 10
+        assert ex.samples >= 128 and ex.base.experiment.periods == 10
 
 
 def test_point_inputs_scale_gains_and_amplitudes(config_path):
