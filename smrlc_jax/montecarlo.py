@@ -47,12 +47,12 @@ from smrlc_jax.sim import Experiment, Metrics, simulate
 
 AXIS = "samples"
 
-PER_DEVICE_CHUNK = {"cpu": 256, "gpu": 16384, "tpu": 16384}
+PER_DEVICE_CHUNK = {"cpu": 256, "gpu": 65536, "tpu": 16384}
 """Default samples per device and chunk (whole groups of ``GROUP``): small enough on the CPU for a
 progress bar and Ctrl-C to answer within seconds; on accelerators a start that the memory check
 of ``make_runner`` shrinks when it must."""
 
-GROUP = {"cpu": 128, "gpu": 4096, "tpu": 4096}
+GROUP = {"cpu": 128, "gpu": 16384, "tpu": 4096}
 """Samples vmapped together, per platform. A device runs its share of a chunk as a loop over
 groups of exactly this many samples (``lax.map`` of a vmap), so every sample is computed by the
 same compiled group body whatever the chunk size or device count, and its result is the same
