@@ -452,10 +452,14 @@ def build(setup: Setup):
     return problem, held
 
 
-def tuned_config(cfg, gains) -> dict:
-    """The experiment's resolved config with the gains replaced (plain TOML-able values)."""
+def tuned_config(cfg, gains, name: str | None = None) -> dict:
+    """The experiment's resolved config with the gains replaced (plain TOML-able values), and
+    [experiment].name set to ``name`` when given (so that results of the tuned gains do not
+    land on those of the original experiment)."""
     raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in cfg.resolved.items()}
     raw["gains"] = {k: np.asarray(v, np.float64).tolist() for k, v in gains._asdict().items()}
+    if name is not None:
+        raw["experiment"]["name"] = name
     return raw
 
 
@@ -464,10 +468,11 @@ def _tuned_toml(setup: Setup, gains) -> str:
 
     head = (
         f"# Tuned by `smrlc tune --config {setup.path}` from {setup.experiment_path.name}:\n"
-        "# the complete experiment config with the tuned [gains]; `smrlc simulate --config` and\n"
-        "# `smrlc bound --config` read it as it is.\n"
+        "# the complete experiment config with the tuned [gains] (and [experiment].name\n"
+        "# <tuning name>_tuned); `smrlc simulate --config` and `smrlc bound --config` read it as\n"
+        "# it is.\n"
     )
-    return head + tomli_w.dumps(tuned_config(setup.cfg, gains))
+    return head + tomli_w.dumps(tuned_config(setup.cfg, gains, f"{setup.name}_tuned"))
 
 
 # --- reporting -------------------------------------------------------------------------------

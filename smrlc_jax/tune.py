@@ -195,6 +195,8 @@ def make_parametrization(
             raise ValueError(f"box {k} = {raw!r}: lo must be finite and hi a number (inf allowed)")
         if np.any(lo <= 0):
             raise ValueError(f"box {k}: lower end {lo.tolist()} must be > 0 (gains stay positive)")
+        if np.any(np.isinf(hi)) and not np.all(np.isinf(hi)):
+            raise ValueError(f"box {k}: upper end {hi.tolist()}: give inf for all joints or none")
         if np.any(lo >= hi):
             raise ValueError(
                 f"box {k}: lower end {lo.tolist()} must be below the upper end {hi.tolist()}"
@@ -244,8 +246,7 @@ def make_batch(
     """
     dtype = jnp.dtype(exp.dtype)
     key = jax.random.key(seed)
-    idx = jnp.arange(start, start + n_samples)
-    keys = jax.vmap(lambda i: simulation_key(sample_key(key, i)))(idx)
+    keys = _keys(key, start, n_samples)
     if spec is None:
         if n_samples != 1:
             raise ValueError("without a Monte-Carlo spec the batch is the one given plant")
@@ -255,10 +256,20 @@ def make_batch(
     plant = plant_for(spec, exp.plant)
     run_exp = exp if plant is exp.plant else dataclasses.replace(exp, plant=plant)
     cast = lambda t: jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), t)
-    p, nom, dist = sample(
-        spec, key, n_samples, cast(plant_params), cast(nominal_params), start=start, dtype=dtype
-    )
+    p, nom, dist = _sample(spec, key, n_samples, cast(plant_params), cast(nominal_params), start)
     return run_exp, SampleBatch(p, nom, dist, keys)
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def _keys(key, start: int, n: int):
+    return jax.vmap(lambda i: simulation_key(sample_key(key, i)))(start + jnp.arange(n))
+
+
+@functools.partial(jax.jit, static_argnames=("spec", "n_samples", "start"))
+def _sample(spec, key, n_samples, plant_params, nominal_params, start):
+    """``disturbance.sample`` compiled once (eagerly it would compile every small op)."""
+    dtype = jax.tree_util.tree_leaves(plant_params)[0].dtype
+    return sample(spec, key, n_samples, plant_params, nominal_params, start=start, dtype=dtype)
 
 
 class Observation(NamedTuple):
@@ -457,6 +468,15 @@ class BoundLoss:
         )
 
 
+jax.tree_util.register_dataclass(
+    BoundLoss,
+    data_fields=[
+        "L0", "L1", "L2", "lambda_max_M", "sigma_s", "unit", "infeasible_value", "infeasible_slope"
+    ],
+    meta_fields=[],
+)  # fmt: skip
+
+
 @functools.partial(jax.jit, static_argnames=("n_grid",))
 def feasibility_margin(gains: Gains, inputs: theorem.BoundInputs, n_grid: int = 24):
     """max over a (c, σ_S) grid of λ_min(S R_S S), S = diag(D)^(−1/2) (1/s): > 0 iff some grid
@@ -505,6 +525,17 @@ def bound_loss(spec: BoundLoss, gains: Gains, reaching: str):
         "margin": margin,
     }
     return value, aux
+
+
+# Compiled once per (static) spec: the losses and the parametrisation run inside an eager
+# value-and-gradient, where every small op would otherwise be compiled on its own.
+_simulated_loss_jit = jax.jit(simulated_loss, static_argnums=0)
+_bound_loss_jit = jax.jit(bound_loss, static_argnums=2)  # BoundLoss is a pytree: traced
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _to_gains(param: Parametrization, theta: dict, base: Gains) -> Gains:
+    return param.to_gains(theta, base)
 
 
 @dataclass(frozen=True)
@@ -650,11 +681,11 @@ def loss_of_gains(
         g = gains if sim_gains is None else sim_gains
         if obs is None:
             obs = observe(exp, g, batch, loss.simulated.torque_stats)
-        v, a = simulated_loss(loss.simulated, obs)
+        v, a = _simulated_loss_jit(loss.simulated, obs)
         total = total + (loss.weight_simulated if loss.kind == "mix" else 1.0) * v
         aux.update({"simulated": v, **a})
     if loss.uses_bound:
-        v, a = bound_loss(loss.bound, gains, reaching)
+        v, a = _bound_loss_jit(loss.bound, gains, reaching)
         total = total + (loss.weight_bound if loss.kind == "mix" else 1.0) * v
         aux.update({"bound_loss": v, **a})
     return total, aux, obs
@@ -662,7 +693,7 @@ def loss_of_gains(
 
 def objective(problem: Problem, theta: dict, delta=None):
     """(loss, aux) of θ as the optimiser sees it (the training experiment, δ_t = ``delta``)."""
-    gains = problem.param.to_gains(theta, problem.gains)
+    gains = _to_gains(problem.param, theta, problem.gains)
     sim_gains = gains
     if delta is not None and problem.uses_surrogate:
         sim_gains = gains._replace(delta=jnp.full_like(gains.delta, delta))
@@ -809,7 +840,11 @@ def optimize(
     callback: Callable[[dict], None] | None = None,
     record: Callable[[dict, int], dict] | None = None,
 ) -> OptimizeResult:
-    """The optax loop. value_and_grad(θ, step) -> (loss, aux, grad); ``steps`` evaluations.
+    """The optax loop. value_and_grad(θ, k) -> (loss, aux, grad); ``steps`` evaluations.
+
+    k is the iteration: the number of updates accepted so far (a retried step keeps its k, so
+    a schedule that depends on k, such as the surrogate's δ, holds still while the guard
+    backs off). ``plateau_start`` and ``select_from`` count iterations too.
 
     NaN guard: when the loss or the gradient at θ is not finite, θ and the optimiser state go
     back to the last accepted iterate and its update is applied again scaled by ``backoff``ⁿ
@@ -833,19 +868,21 @@ def optimize(
     best_sel = (math.inf, None)
     history, status = [], "completed"
     t0 = time.perf_counter()
+    k = 0
     for step in range(steps):
         ts = time.perf_counter()
-        loss, aux, grad = value_and_grad(theta, step)
+        loss, aux, grad = value_and_grad(theta, k)
         gnorm = float(optax.tree.norm(grad))
         loss = float(loss)
         ok = math.isfinite(loss) and math.isfinite(gnorm)
         entry = {
             "step": step,
+            "iteration": k,
             "loss": loss if ok else None,
             "grad_norm": gnorm if ok else None,
             "accepted": ok,
             "update_scale": scale,
-            "learning_rate": spec.learning_rate_at(step, steps) * scale,
+            "learning_rate": spec.learning_rate_at(k, steps) * scale,
         }
         if ok:
             entry.update({k: _item(v) for k, v in aux.items()})
@@ -870,13 +907,14 @@ def optimize(
             theta = _step(theta, updates, scale)
             continue
         fails = 0
-        if step >= select_from and loss < best_sel[0]:
+        if k >= select_from and loss < best_sel[0]:
             best_sel = (loss, theta)
         last_ok = theta
         prev = (theta, state, grad)
         updates, state = opt.update(grad, state, theta)
         theta = _step(theta, updates, scale)
-        if spec.patience is not None and step >= plateau_start:
+        k += 1
+        if spec.patience is not None and k - 1 >= plateau_start:
             if loss < best * (1 - spec.min_delta):
                 best, since_best = loss, 0
             else:
@@ -938,8 +976,8 @@ def tune(
     n_anneal = sur.anneal_steps(steps) if active else 0
     select_from = min(n_anneal, steps - 1)
 
-    def vg(theta, step):
-        delta = sur.delta(step, steps) if active else None
+    def vg(theta, k):
+        delta = sur.delta(k, steps) if active else None
         (loss, aux), grad = jax.value_and_grad(
             lambda th: objective(problem, th, delta), has_aux=True
         )(theta)

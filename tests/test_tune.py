@@ -98,24 +98,25 @@ def test_cvar_is_the_mean_of_the_worst_fraction():
 
 # --- gradients against finite differences ----------------------------------------------------
 
-SATURATING = tune.SimLoss(
-    error="rms", joint_weights=(0.3, 1.0, 1.0), saturation=1.0, torque_limit=(1.0, 5.0, 40.0)
-)
-TORQUE = tune.SimLoss(torque_rms=0.1, chattering=5.0, torque_ref=(2.0, 10.0, 60.0))
+# Every simulated loss carries a small torque-RMS term, so that all of them read the torque
+# trace and share one compiled simulation (and its VJP).
+TRACE = {"torque_rms": 1e-3, "torque_ref": (2.0, 10.0, 60.0)}
+MAX_CVAR = tune.SimLoss(error="max", reduce="cvar", alpha=0.5, last_periods=2, **TRACE)
 LOSSES = {
-    "simulated_mean_rms_saturation": tune.Loss("simulated", simulated=SATURATING),
-    "simulated_torque_chattering": tune.Loss("simulated", simulated=TORQUE),
-    "simulated_cvar_max": tune.Loss(
-        "simulated", simulated=tune.SimLoss(error="max", reduce="cvar", alpha=0.5, last_periods=2)
+    "simulated_mean_rms_saturation": tune.Loss(
+        "simulated",
+        simulated=tune.SimLoss(
+            joint_weights=(0.3, 1.0, 1.0), saturation=1.0, torque_limit=(1.0, 5.0, 40.0), **TRACE
+        ),
     ),
+    "simulated_torque_chattering": tune.Loss(
+        "simulated",
+        simulated=tune.SimLoss(**{**TRACE, "torque_rms": 0.1}, chattering=5.0),
+    ),
+    "simulated_cvar_max": tune.Loss("simulated", simulated=MAX_CVAR),
     "bound": tune.Loss("bound"),
     "bound_infeasible": tune.Loss("bound", bound=tune.BoundLoss(L0=21.6, L1=117.0, L2=110.0)),
-    "mix": tune.Loss(
-        "mix",
-        simulated=tune.SimLoss(error="max", reduce="cvar", alpha=0.5, last_periods=2),
-        weight_simulated=1.0,
-        weight_bound=0.5,
-    ),
+    "mix": tune.Loss("mix", simulated=MAX_CVAR, weight_simulated=1.0, weight_bound=0.5),
 }
 
 
@@ -249,7 +250,11 @@ def test_tune_command_lowers_the_loss_and_writes_a_loadable_config(tmp_path, cap
         assert (out / f).stat().st_size > 0, f
     tuned = config.load(out / "tuned.toml")
     np.testing.assert_allclose(tuned.gains.K, summary["tuned_gains"]["K"], rtol=1e-12)
-    assert tuned.resolved["experiment"] == small_config().resolved["experiment"]
+    original = small_config().resolved
+    assert tuned.resolved["experiment"] == {**original["experiment"], "name": "tuning_tuned"}
+    assert {k: v for k, v in tuned.resolved.items() if k not in ("gains", "experiment")} == {
+        k: v for k, v in original.items() if k not in ("gains", "experiment")
+    }
     sim_out = tmp_path / "sim.json"
     assert main(["simulate", "--config", str(out / "tuned.toml"), "--out", str(sim_out)]) == 0
     # never over existing results without --force
