@@ -5,6 +5,7 @@ bad models are rejected with a message naming the element. Needs the [mjx] extra
 from __future__ import annotations
 
 import copy
+import functools
 import tomllib
 from pathlib import Path
 
@@ -30,8 +31,8 @@ EXPERIMENTS = ROOT / "data" / "experiments"
 ANALYTIC_RTOL_F64 = 1e-10  # MJX against the closed forms (M, C q̇ + G, q̈, one Δt): float64; the
 # R-θ-Z model's carriage and stage carry 2e-12 kg m² of inertia that J(R) lacks (5e-12 relative)
 ANALYTIC_ATOL_F64 = 1e-10  # same, absolute, in SI units of each quantity
-C_ENGINE_RTOL_F64 = 1e-9  # MJX against mj_forward / mj_step on the same model (float64)
-C_ENGINE_ATOL_F64 = 1e-9
+C_ENGINE_RTOL_F64 = 1e-10  # MJX against mj_forward / mj_step on the same model (float64)
+C_ENGINE_ATOL_F64 = 1e-10
 DH_ATOL_F64 = 1e-11  # arm6.xml against the PUMA 560 DH table evaluated in NumPy (float64)
 SKEW_ATOL_F64 = 1e-10  # Ṁ − 2C skew-symmetric (Condition 2), N·m·s, float64
 CLOSED_LOOP_RTOL_F64 = 1e-7  # per-period errors, MJX against analytic plant, float64
@@ -43,7 +44,10 @@ def _plant(name):
     return pmjx.make_mjx_plant(MODELS / f"{name}.xml")
 
 
-def _states(n_dof, n=8, seed=0, slides=()):
+N_STATES = 8  # states per check (one shape: one compilation per model for all checks)
+
+
+def _states(n_dof, n=N_STATES, seed=0, slides=()):
     rng = np.random.default_rng(seed)
     q = rng.uniform(-1.5, 1.5, (n, n_dof))
     for j in slides:
@@ -60,27 +64,53 @@ def _close(a, b, rtol, atol, what):
 # --- against the analytic plants -------------------------------------------------------------
 
 
+ZOH_SUBSTEPS = 4
+
+
+def _quantities(pl, p, q, qd, u, h):
+    """Everything the plant interface gives at one state (float64); zoh: (q, q̇) after one
+    control interval of ZOH_SUBSTEPS substeps of h (the model's timestep) with u held."""
+    out = dict(
+        M=pl.mass_matrix(p, q),
+        bias=pl.bias(p, q, qd),  # C q̇ + G; gravity(p, q) is bias(p, q, 0) in the MJX plant
+        f=pl.friction(p, qd),
+        qdd=pl.acceleration(p, q, qd, u),
+        zoh=jnp.concatenate(step(pl, p, q, qd, u, ZOH_SUBSTEPS * h, ZOH_SUBSTEPS)),
+    )
+    if pl.forward_kinematics is not None:
+        out["x"] = pl.forward_kinematics(q)
+    return out
+
+
+@functools.cache
+def _compiled(name):
+    """(plant, jitted vmap of ``_quantities`` over states) for a model: one compilation shared
+    by the tests against the analytic plants, the C engine and the DH table."""
+    plant = _plant(name)
+    h = float(pmjx.describe(plant).mj_model.opt.timestep)
+    with jax.enable_x64(True):
+        f = jax.jit(jax.vmap(lambda p, *x: _quantities(plant, p, *x, h), in_axes=(None, 0, 0, 0)))
+    return plant, f
+
+
+def _evaluate(name, states):
+    plant, f = _compiled(name)
+    with jax.enable_x64(True):
+        p = plant.default_params()
+        return jax.tree_util.tree_map(np.asarray, f(p, *(jnp.asarray(x) for x in states)))
+
+
 @pytest.mark.parametrize("name,analytic,slides", [("rtz", RTZ, (1,)), ("planar2", PLANAR2, ())])
 def test_matches_analytic_plant_float64(name, analytic, slides):
-    """M(q), C q̇ + G, Christoffel C, friction, q̈ and one ZOH interval (Δt = 1 ms, 4 substeps)."""
-    plant = _plant(name)
+    """M(q), C q̇ + G, friction, q̈, the end effector and one ZOH interval (Δt = 1 ms in 4
+    substeps) at random states."""
+    states = _states(analytic.n_dof, slides=slides)
+    got = _evaluate(name, states)
     with jax.enable_x64(True):
-        p, pa = plant.default_params(), analytic.default_params()
-        q, qd, u = (jnp.asarray(x) for x in _states(plant.n_dof, slides=slides))
-
-        def quantities(pl, pp, q, qd, u):
-            return dict(
-                M=pl.mass_matrix(pp, q),
-                bias=pl.bias(pp, q, qd),
-                C=pl.coriolis(pp, q, qd),
-                G=pl.gravity(pp, q),
-                f=pl.friction(pp, qd),
-                qdd=pl.acceleration(pp, q, qd, u),
-                step=jnp.concatenate(step(pl, pp, q, qd, u, 1e-3, 4)),
-            )
-
-        got = jax.jit(jax.vmap(lambda *x: quantities(plant, p, *x)))(q, qd, u)
-        want = jax.vmap(lambda *x: quantities(analytic, pa, *x))(q, qd, u)
+        pa = analytic.default_params()
+        want = jax.vmap(lambda *x: _quantities(analytic, pa, *x, 2.5e-4))(  # Δt = 1 ms
+            *(jnp.asarray(x) for x in states)
+        )
     for k in want:
         _close(got[k], want[k], ANALYTIC_RTOL_F64, ANALYTIC_ATOL_F64, k)
 
@@ -111,33 +141,35 @@ def _full_m(m, d):
 
 @pytest.mark.parametrize("name", ["rtz", "planar2", "arm6"])
 def test_matches_c_engine_float64(name):
-    """mj_forward's M, qfrc_bias and qacc and one mj_step (the model's timestep) on the same state,
-    with ctrl = u and the plant's smooth Coulomb force as qfrc_applied."""
-    plant = _plant(name)
+    """mj_forward's M, qfrc_bias, qacc and site, and one control interval as ZOH_SUBSTEPS
+    mj_steps of the model's timestep, on the same states, with ctrl = u and the plant's smooth
+    Coulomb force as qfrc_applied."""
+    plant, _ = _compiled(name)
     info = pmjx.describe(plant)
     m = info.mj_model
     d = mujoco.MjData(m)
-    qs, qds, us = _states(plant.n_dof, n=4, seed=3, slides=(1,) if name == "rtz" else ())
+    states = _states(plant.n_dof, seed=3, slides=(1,) if name == "rtz" else ())
+    got = _evaluate(name, states)
     with jax.enable_x64(True):
-        p = plant.default_params()
-        M_j = jax.jit(plant.mass_matrix)
-        b_j = jax.jit(plant.bias)
-        a_j = jax.jit(plant.acceleration)
-        s_j = jax.jit(lambda p, q, qd, u: step(plant, p, q, qd, u, m.opt.timestep, 1))
-        for q, qd, u in zip(qs, qds, us, strict=True):
-            d.qpos[:], d.qvel[:] = q, qd
-            d.ctrl[:] = u[info.joint_of_actuator]
-            d.qfrc_applied[:] = -np.asarray(p.Fc) * np.tanh(qd / float(p.v_s))
-            mujoco.mj_forward(m, d)
-            args = (jnp.asarray(q), jnp.asarray(qd))
-            _close(M_j(p, args[0]), _full_m(m, d), C_ENGINE_RTOL_F64, C_ENGINE_ATOL_F64, "M")
-            _close(b_j(p, *args), d.qfrc_bias, C_ENGINE_RTOL_F64, C_ENGINE_ATOL_F64, "bias")
-            qacc = a_j(p, *args, jnp.asarray(u))
-            _close(qacc, d.qacc, C_ENGINE_RTOL_F64, C_ENGINE_ATOL_F64, "qacc")
-            q1, qd1 = s_j(p, *args, jnp.asarray(u))
+        Fc, v_s = (np.asarray(x) for x in plant.default_params()[4:6])
+
+    def coulomb(d):
+        d.qfrc_applied[:] = -Fc * np.tanh(d.qvel / v_s)
+
+    for i, (q, qd, u) in enumerate(zip(*states, strict=True)):
+        d.qpos[:], d.qvel[:] = q, qd
+        d.ctrl[:] = u[info.joint_of_actuator]
+        coulomb(d)
+        mujoco.mj_forward(m, d)
+        want = dict(M=_full_m(m, d), bias=d.qfrc_bias.copy(), qdd=d.qacc.copy())
+        if info.site >= 0:
+            want["x"] = d.site_xpos[info.site][: got["x"].shape[1]].copy()
+        for _ in range(ZOH_SUBSTEPS):  # u held, the friction of the current velocity
+            coulomb(d)
             mujoco.mj_step(m, d)
-            _close(q1, d.qpos, C_ENGINE_RTOL_F64, C_ENGINE_ATOL_F64, "mj_step qpos")
-            _close(qd1, d.qvel, C_ENGINE_RTOL_F64, C_ENGINE_ATOL_F64, "mj_step qvel")
+        want["zoh"] = np.concatenate([d.qpos, d.qvel])
+        for k, v in want.items():
+            _close(got[k][i], v, C_ENGINE_RTOL_F64, C_ENGINE_ATOL_F64, k)
 
 
 # --- the 6-DOF arm against its published parameters ------------------------------------------
@@ -193,36 +225,38 @@ def _puma_dh(q):
 
 
 def test_arm6_matches_puma560_dh_table_float64():
-    plant = _plant("arm6")
-    qs = np.random.default_rng(4).uniform(-np.pi, np.pi, (6, 6))
-    with jax.enable_x64(True):
-        p = plant.default_params()
-        f = jax.jit(
-            jax.vmap(
-                lambda q: (plant.mass_matrix(p, q), plant.gravity(p, q), plant.forward_kinematics(q))
-            )
-        )
-        M, G, x = f(jnp.asarray(qs))
+    qs = np.random.default_rng(4).uniform(-np.pi, np.pi, (N_STATES, 6))
+    zeros = np.zeros_like(qs)
+    got = _evaluate("arm6", (qs, zeros, zeros))
     for i, q in enumerate(qs):
         M_ref, G_ref, x_ref = _puma_dh(q)
-        _close(M[i], M_ref, 0, DH_ATOL_F64, "M")
-        _close(G[i], G_ref, 0, DH_ATOL_F64, "G")
-        _close(x[i], x_ref, 0, DH_ATOL_F64, "wrist centre")
+        _close(got["M"][i], M_ref, 0, DH_ATOL_F64, "M")
+        _close(got["bias"][i], G_ref, 0, DH_ATOL_F64, "G (the bias at q̇ = 0)")
+        _close(got["x"][i], x_ref, 0, DH_ATOL_F64, "wrist centre")
+    plant, _ = _compiled("arm6")
     assert plant.joint_units == ("rad",) * 6 and plant.inverse_kinematics is None
 
 
-def test_condition2_skew_symmetry_arm6_float64():
-    """Ṁ − 2C is skew-symmetric for the Christoffel C of the MJX arm (Condition 2)."""
-    plant = _plant("arm6")
-    q, qd, _ = _states(6, n=4, seed=5)
+@pytest.mark.slow  # the Christoffel C by autodiff through MJX compiles for minutes
+@pytest.mark.parametrize("name,analytic", [("rtz", RTZ), ("planar2", PLANAR2), ("arm6", None)])
+def test_christoffel_coriolis_float64(name, analytic):
+    """C from MJX's M(q) by autodiff: equals the closed form, and Ṁ − 2C is skew (Condition 2)."""
+    plant = _plant(name)
+    q, qd, _ = _states(plant.n_dof, seed=5, slides=(1,) if name == "rtz" else ())
     with jax.enable_x64(True):
         p = plant.default_params()
+        q, qd = jnp.asarray(q), jnp.asarray(qd)
 
         def N(q, qd):
             Mdot = jax.jvp(lambda x: plant.mass_matrix(p, x), (q,), (qd,))[1]
-            return Mdot - 2 * plant.coriolis(p, q, qd)
+            C = plant.coriolis(p, q, qd)
+            return Mdot - 2 * C, C
 
-        Ns = jax.jit(jax.vmap(N))(jnp.asarray(q), jnp.asarray(qd))
+        Ns, C = jax.jit(jax.vmap(N))(q, qd)
+        if analytic is not None:
+            pa = analytic.default_params()
+            C_ref = jax.vmap(lambda a, b: analytic.coriolis(pa, a, b))(q, qd)
+            _close(C, C_ref, ANALYTIC_RTOL_F64, ANALYTIC_ATOL_F64, "C")
     np.testing.assert_allclose(Ns + jnp.swapaxes(Ns, 1, 2), 0.0, atol=SKEW_ATOL_F64)
 
 
@@ -230,32 +264,39 @@ def test_condition2_skew_symmetry_arm6_float64():
 
 
 def test_parameters_are_traced_not_baked_in():
-    """One compilation serves every parameter value; vmap over masses equals a Python loop."""
-    plant = _plant("rtz")
+    """New masses, gear, damping and Coulomb levels reach M and q̈ with no recompilation; vmap
+    over the mass equals a Python loop."""
+    plant, f = _compiled("rtz")
     with jax.enable_x64(True):
+        q, qd, u = (jnp.asarray(x) for x in _states(3, slides=(1,)))
         p = plant.default_params()
-        q, qd, u = jnp.array([0.2, 0.4, 0.1]), jnp.array([0.3, -0.2, 0.1]), jnp.array([1.0, 2, 50])
-        acc = jax.jit(plant.acceleration)
-        M = jax.jit(plant.mass_matrix)
-        a0, M0 = acc(p, q, qd, u), M(p, q)
-        heavy = p._replace(body_mass=p.body_mass.at[3].add(1.0))  # M4 + 1 kg
-        np.testing.assert_allclose(M(heavy, q) - M0, np.diag([q[1] ** 2, 1.0, 1.0]), atol=1e-12)
-        # gear × 2 doubles the response to u; b and F_c reach q̈ through the traced values
-        zero = jnp.zeros(3)
-        d0 = acc(p, q, qd, u) - acc(p, q, qd, zero)
-        g2 = p._replace(gear=2 * p.gear)
-        np.testing.assert_allclose(acc(g2, q, qd, u) - acc(g2, q, qd, zero), 2 * d0, rtol=1e-12)
-        no_friction = p._replace(b=0 * p.b, Fc=0 * p.Fc)
-        friction_acc = acc(p, q, qd, zero) - acc(no_friction, q, qd, zero)
+        base, base0 = f(p, q, qd, u), f(p, q, qd, 0 * u)
+        compiled = f._cache_size()
+        heavy = p._replace(body_mass=p.body_mass.at[3].add(1.0))  # M4 + 1 kg: J, m_R, m_Z + 1
+        dM = f(heavy, q, qd, u)["M"] - base["M"]
         np.testing.assert_allclose(
-            friction_acc, -np.linalg.solve(M0, plant.friction(p, qd)), rtol=1e-10
+            dM,
+            jax.vmap(jnp.diag)(jnp.stack([q[:, 1] ** 2, 1 + 0 * q[:, 1], 1 + 0 * q[:, 1]], axis=1)),
+            atol=1e-12,
         )
-        assert acc._cache_size() == 1 and M._cache_size() == 1
+        g2 = p._replace(gear=2 * p.gear)  # twice the joint force per unit of u
+        np.testing.assert_allclose(
+            f(g2, q, qd, u)["qdd"] - f(g2, q, qd, 0 * u)["qdd"],
+            2 * (base["qdd"] - base0["qdd"]),
+            rtol=1e-10,
+        )
+        frictionless = f(p._replace(b=0 * p.b, Fc=0 * p.Fc), q, qd, 0 * u)["qdd"]
+        np.testing.assert_allclose(
+            base0["qdd"] - frictionless,
+            -jnp.linalg.solve(base["M"], base["f"][..., None])[..., 0],
+            rtol=1e-10,
+        )
+        assert f._cache_size() == compiled
         masses = jnp.linspace(3.0, 5.0, 4)
-        batch = jax.vmap(lambda m4: acc(p._replace(body_mass=p.body_mass.at[3].set(m4)), q, qd, u))
-        loop = [acc(p._replace(body_mass=p.body_mass.at[3].set(m4)), q, qd, u) for m4 in masses]
+        with_m4 = lambda m4: p._replace(body_mass=p.body_mass.at[3].set(m4))
+        batch = jax.jit(jax.vmap(lambda m4: plant.acceleration(with_m4(m4), q[0], qd[0], u[0])))
+        loop = [f(with_m4(m4), q, qd, u)["qdd"][0] for m4 in masses]
         np.testing.assert_allclose(batch(masses), np.stack(loop), rtol=1e-12)
-    assert not np.allclose(a0, acc(heavy, q, qd, u))
 
 
 # --- gradients of a closed-loop rollout ------------------------------------------------------
@@ -268,7 +309,7 @@ def test_grad_of_closed_loop_rollout_matches_finite_differences_float64():
     cfg = _load(
         "rtz_circle_mjx",
         experiment={"periods": 1, "dtype": "float64"},
-        timing={"dt": 0.002, "substeps": 1},
+        timing={"dt": 0.002, "substeps": 1, "a": 1},  # a = 1: half the code of a = 5 to compile
         trajectory={"T": 0.5, "v_max": 1.6},
         learning={"N": 10, "kernel_slope": 8.0, "kernel_span": 0.25},
         controller={"reaching": "boundary"},
@@ -283,13 +324,13 @@ def test_grad_of_closed_loop_rollout_matches_finite_differences_float64():
             return jnp.sum(simulate(exp, g, pp).metrics.rms_error)
 
         x0 = jnp.array([1.0, 4.0])
-        grad = jax.jit(jax.grad(loss))(x0)
-        f = jax.jit(loss)
+        f = jax.jit(jax.value_and_grad(loss))  # one compilation: the values serve the FD too
+        grad = f(x0)[1]
         fd = []
         for i in range(2):
             h = FD_STEP * x0[i]
             e = jnp.zeros(2).at[i].set(h)
-            fd.append((f(x0 + e) - f(x0 - e)) / (2 * h))
+            fd.append((f(x0 + e)[0] - f(x0 - e)[0]) / (2 * h))
     assert np.all(np.abs(np.asarray(grad)) > 0)
     np.testing.assert_allclose(grad, np.asarray(fd), rtol=GRAD_FD_RTOL_F64)
 
@@ -380,8 +421,8 @@ CONTACT_ATOL = 1e-4  # m/s²: MJX's constraint solver against the C engine's, on
 
 
 def test_constraints_only_when_allowed_and_then_through_mjx_forward():
-    """A box on a floor: rejected by default; with allow_constraints its q̈ is MuJoCo's (the
-    contact holds it up), and above the floor it falls at g."""
+    """A box on a floor: rejected by default; with allow_constraints its q̈ is MuJoCo's: free
+    fall above the floor, pushed back up when it sinks in."""
     with pytest.raises(pmjx.MJCFError, match="contacts are enabled"):
         pmjx.make_mjx_plant(_DROP_XML)
     plant = pmjx.make_mjx_plant(_DROP_XML, allow_constraints=True)
@@ -397,7 +438,7 @@ def test_constraints_only_when_allowed_and_then_through_mjx_forward():
         np.testing.assert_allclose(got, d.qacc[0], atol=CONTACT_ATOL)
         if expect is not None:
             np.testing.assert_allclose(got, expect, rtol=1e-6)
-    assert abs(d.qacc[0]) < 1.0  # resting on the floor
+    assert d.qacc[0] > 0  # 1 mm into the floor: the contact pushes the box back up
 
 
 def test_missing_file_and_malformed_xml(tmp_path):

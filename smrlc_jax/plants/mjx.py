@@ -396,6 +396,9 @@ def _plant(m: mujoco.MjModel, info: MJXModel, name: str) -> Plant:
     act_of_joint = info.actuator_of_joint
     joint_of_act = info.joint_of_actuator
     gdir = info.gravity_direction
+    # Index arrays are made in the trace as int32: a NumPy int64 index cached from an x64 trace
+    # breaks a later trace without x64 (lax.add of int64 and int32 in JAX's indexing).
+    identity = bool(np.all(joint_of_act == np.arange(n)))
     numerics = {
         _name(m, mujoco.mjtObj.mjOBJ_NUMERIC, i): np.array(
             m.numeric_data[m.numeric_adr[i] : m.numeric_adr[i] + m.numeric_size[i]]
@@ -417,22 +420,29 @@ def _plant(m: mujoco.MjModel, info: MJXModel, name: str) -> Plant:
         return MJXParams(**{k: jnp.asarray(v) for k, v in defaults.items()})
 
     @functools.cache
-    def device_model(dtype: str):
-        # Built once per float type from the C model, outside any trace; float64 needs x64 on.
-        with jax.ensure_compile_time_eval(), jax.enable_x64(dtype == "float64"):
+    def device_model(dtype: str, x64: bool):
+        # Built once per float type and x64 mode (its integer width must match the trace's),
+        # outside any trace, from the C model.
+        with jax.ensure_compile_time_eval(), jax.enable_x64(x64):
             mx = mjx.put_model(m, impl="jax")
             dx = mjx.make_data(mx, impl="jax")
         return _cast(mx, dtype), _cast(dx, dtype)
 
+    def device(dtype):
+        x64 = jax.dtypes.canonicalize_dtype(jnp.int64) == jnp.int64
+        return device_model(jnp.dtype(dtype).name, x64)
+
     def model_with(p: MJXParams, dtype):
-        mx, dx = device_model(jnp.dtype(dtype).name)
+        mx, dx = device(dtype)
         cast = lambda x: jnp.asarray(x, dtype)
         mx = mx.replace(
             body_mass=jnp.concatenate([mx.body_mass[:1], cast(p.body_mass)]),
             body_inertia=jnp.concatenate([mx.body_inertia[:1], cast(p.body_inertia)]),
             dof_armature=cast(p.armature),
             dof_damping=cast(p.b),
-            actuator_gear=mx.actuator_gear.at[act_of_joint, 0].set(cast(p.gear)),
+            actuator_gear=mx.actuator_gear.at[jnp.asarray(act_of_joint, jnp.int32), 0].set(
+                cast(p.gear)
+            ),
             opt=mx.opt.replace(gravity=cast(p.g) * jnp.asarray(gdir, dtype)),
         )
         return mx, dx
@@ -470,7 +480,7 @@ def _plant(m: mujoco.MjModel, info: MJXModel, name: str) -> Plant:
     def acceleration(p, q, qd, u):
         """q̈ (n,) = M⁻¹(gear ⊙ u − C q̇ − G − b ⊙ q̇ − F_c ⊙ tanh(q̇/v_s)) from MJX's stages."""
         coulomb = jnp.asarray(p.Fc, q.dtype) * jnp.tanh(qd / jnp.asarray(p.v_s, q.dtype))
-        ctrl = u[joint_of_act]
+        ctrl = u if identity else u[jnp.asarray(joint_of_act, jnp.int32)]
         if info.has_constraints:
             mx, dx = model_with(p, q.dtype)
             d = dx.replace(qpos=q, qvel=qd, ctrl=ctrl, qfrc_applied=-coulomb)
@@ -489,7 +499,7 @@ def _plant(m: mujoco.MjModel, info: MJXModel, name: str) -> Plant:
 
         def fk(q):
             """End-effector site position (3,) in m (MJX forward kinematics)."""
-            mx, dx = device_model(jnp.dtype(q.dtype).name)
+            mx, dx = device(q.dtype)
             return mjx.kinematics(mx, dx.replace(qpos=q)).site_xpos[site].astype(q.dtype)
 
     return Plant(
