@@ -52,6 +52,9 @@ SECTIONS = {
         "dtype",
         "seed",
         "divergence_threshold",
+        "model",  # the keys below: plant = "mjx" only
+        "kinematics",
+        "allow_constraints",
     },
     "timing": {"dt", "substeps", "integrator", "a", "delay"},
     "trajectory": None,  # depends on kind
@@ -173,8 +176,24 @@ def _path_from(table: dict):
     return kind, path
 
 
-def from_dict(raw: dict, name: str = "config") -> Config:
-    """Validate a config dict (as read from TOML) and build the ``Config``."""
+def _mjx_plant(ex: dict, base_dir: Path):
+    try:
+        from smrlc_jax.plants import mjx
+    except ImportError as err:
+        raise ConfigError(
+            f"[experiment].plant = 'mjx' needs MuJoCo MJX ({err}); install it with "
+            "pip install -e '.[mjx]'"
+        ) from None
+    try:
+        return mjx.plant_from_config(ex, base_dir=base_dir)
+    except mjx.MJCFError as err:
+        raise ConfigError(str(err)) from None
+
+
+def from_dict(raw: dict, name: str = "config", base_dir: str | Path = ".") -> Config:
+    """Validate a config dict (as read from TOML) and build the ``Config``.
+
+    base_dir: the folder that relative paths in the config (an MJCF ``model``) start from."""
     raw = copy.deepcopy(raw)
     unknown = sorted(set(raw) - set(SECTIONS))
     if unknown:
@@ -189,8 +208,15 @@ def from_dict(raw: dict, name: str = "config") -> Config:
             _check_keys(sec, raw[sec], allowed)
     ex, tm, lr, ct = (raw.get(s, {}) for s in ("experiment", "timing", "learning", "controller"))
 
-    plant_name = _choice("experiment", "plant", ex.get("plant", "rtz"), PLANTS)
-    plant = PLANTS[plant_name]
+    if ex.get("plant") == "mjx":
+        plant = _mjx_plant(ex, Path(base_dir))
+        plant_name = "mjx"
+    else:
+        mjx_keys = sorted({"model", "kinematics", "allow_constraints"} & set(ex))
+        if mjx_keys:
+            raise ConfigError(f"[experiment].{mjx_keys[0]} is only for plant = 'mjx'")
+        plant_name = _choice("experiment", "plant", ex.get("plant", "rtz"), [*PLANTS, "mjx"])
+        plant = PLANTS[plant_name]
     kind, path = _path_from(raw.get("trajectory", {}))
 
     dt = _num("timing", "dt", tm.get("dt", 1e-3), positive=True)
@@ -313,6 +339,16 @@ def from_dict(raw: dict, name: str = "config") -> Config:
         "experiment": {
             "name": cfg_name,
             "plant": plant_name,
+            **(
+                {"model": str((Path(base_dir) / ex["model"]).resolve())}
+                if plant_name == "mjx"
+                else {}
+            ),
+            **{
+                k: ex[k]
+                for k in ("kinematics", "allow_constraints")
+                if k in ex and plant_name == "mjx"
+            },
             "controller": exp.controller,
             "periods": exp.periods,
             "dtype": exp.dtype,
@@ -431,4 +467,4 @@ def load(path: str | Path | None = None, **overrides) -> Config:
             if sec not in SECTIONS:
                 raise ConfigError(f"unknown config section [{sec}]; allowed: {sorted(SECTIONS)}")
             raw.setdefault(sec, {}).update(table)
-    return from_dict(raw, name=p.stem)
+    return from_dict(raw, name=p.stem, base_dir=p.resolve().parent)

@@ -340,7 +340,7 @@ def test_grad_of_closed_loop_rollout_matches_finite_differences_float64():
 
 def test_arm6_learns_with_the_same_shape_functions_on_every_joint():
     """SMRLC on the PUMA arm (arm6_joint_mjx.toml shortened to 4 s periods at 500 Hz): every
-    joint's per-period max error falls period after period, to ≤ 0.7 of period 1's by period 4."""
+    joint's per-period max error falls period after period, to ≤ 0.6 of period 1's by period 4."""
     cfg = _load(
         "arm6_joint_mjx",
         experiment={"periods": 4},
@@ -352,7 +352,7 @@ def test_arm6_learns_with_the_same_shape_functions_on_every_joint():
     e = np.asarray(res.metrics.max_abs_error)  # (P, 6)
     assert not bool(res.diverged)
     assert np.all(np.diff(e, axis=0) < 0), e
-    assert np.all(e[-1] <= 0.7 * e[0]), e[-1] / e[0]
+    assert np.all(e[-1] <= 0.6 * e[0]), e[-1] / e[0]
 
 
 # --- bad input -------------------------------------------------------------------------------
@@ -509,7 +509,7 @@ def test_experiment_files_load_through_config(name, joints):
     [
         ({"model": "../models/missing.xml"}, "does not exist"),
         ({"model": "../models/README.md"}, "is not a valid MuJoCo model"),
-        ({"q0": [0.0, 0.0, 0.0], "amplitude": [0.1, 0.1, 0.1]}, "q0 has 3 entries"),
+        ({"q0": [0.0, 0.0, 0.0], "amplitude": [0.1, 0.1, 0.1]}, "trajectory gives 3 joints, plant"),
     ],
 )
 def test_bad_mjx_config_exits_2(tmp_path, capsys, change, message):
