@@ -36,7 +36,7 @@ C_ENGINE_ATOL_F64 = 1e-10
 DH_ATOL_F64 = 1e-11  # arm6.xml against the PUMA 560 DH table evaluated in NumPy (float64)
 SKEW_ATOL_F64 = 1e-10  # Ṁ − 2C skew-symmetric (Condition 2), N·m·s, float64
 CLOSED_LOOP_RTOL_F64 = 1e-7  # per-period errors, MJX against analytic plant, float64
-GRAD_FD_RTOL_F64 = 1e-5  # ∇ of a closed-loop loss against central differences, float64
+GRAD_FD_RTOL_F64 = 1e-7  # ∇ of a closed-loop loss against central differences, float64
 FD_STEP = 1e-5  # relative step of the finite differences
 
 

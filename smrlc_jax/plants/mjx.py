@@ -315,12 +315,7 @@ def _inspect(m, label, where, text, kinematics, end_effector, allow_constraints)
             "[experiment].allow_constraints = true, to simulate them without gradients)"
         )
 
-    numerics = {
-        _name(m, obj.mjOBJ_NUMERIC, i): m.numeric_data[
-            m.numeric_adr[i] : m.numeric_adr[i] + m.numeric_size[i]
-        ]
-        for i in range(m.nnumeric)
-    }
+    numerics = _numerics(m)
     if COULOMB_NUMERIC in numerics and numerics[COULOMB_NUMERIC].shape != (m.njnt,):
         fail(
             f'<numeric name="{COULOMB_NUMERIC}"> has {numerics[COULOMB_NUMERIC].size} values; '
@@ -357,6 +352,16 @@ def _inspect(m, label, where, text, kinematics, end_effector, allow_constraints)
         kinematics=kinematics,
         has_constraints=bool(problems),
     )
+
+
+def _numerics(m) -> dict[str, np.ndarray]:
+    """The model's custom numerics by name."""
+    return {
+        _name(m, mujoco.mjtObj.mjOBJ_NUMERIC, i): np.array(
+            m.numeric_data[m.numeric_adr[i] : m.numeric_adr[i] + m.numeric_size[i]]
+        )
+        for i in range(m.nnumeric)
+    }
 
 
 def _text(m, tid) -> str:
@@ -399,12 +404,7 @@ def _plant(m: mujoco.MjModel, info: MJXModel, name: str) -> Plant:
     # Index arrays are made in the trace as int32: a NumPy int64 index cached from an x64 trace
     # breaks a later trace without x64 (lax.add of int64 and int32 in JAX's indexing).
     identity = bool(np.all(joint_of_act == np.arange(n)))
-    numerics = {
-        _name(m, mujoco.mjtObj.mjOBJ_NUMERIC, i): np.array(
-            m.numeric_data[m.numeric_adr[i] : m.numeric_adr[i] + m.numeric_size[i]]
-        )
-        for i in range(m.nnumeric)
-    }
+    numerics = _numerics(m)
     defaults = dict(
         body_mass=np.array(m.body_mass[1:]),
         body_inertia=np.array(m.body_inertia[1:]),
