@@ -4,25 +4,16 @@ states, and its .ipynb and its jupytext twin (.py, percent format) hold the same
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import pytest
 
-NB_DIR = Path(__file__).resolve().parents[1] / "notebooks"
+from tests.notebook_helpers import NB_DIR, assert_paired, execute, images
+
 IPYNB = NB_DIR / "bound_check.ipynb"
-PAIRED = NB_DIR / "bound_check.py"
-TIMEOUT_S = 600
-
-
-def _cells(nb):
-    return [(c.cell_type, c.source.strip()) for c in nb.cells]
 
 
 def test_ipynb_and_py_are_in_sync():
-    jupytext = pytest.importorskip("jupytext")
-    assert _cells(jupytext.read(IPYNB)) == _cells(jupytext.read(PAIRED)), (
-        "notebooks/bound_check.{ipynb,py} differ: run `jupytext --sync notebooks/bound_check.py`"
-    )
+    assert_paired("bound_check")
 
 
 def _summary(nb) -> dict:
@@ -61,18 +52,9 @@ def test_saved_outputs_state_the_verdicts():
 
 
 def test_notebook_runs(tmp_path, monkeypatch):
-    nbformat = pytest.importorskip("nbformat")
-    nbclient = pytest.importorskip("nbclient")
     monkeypatch.setenv("SMRLC_NOTEBOOK_FAST", "1")
-    nb = nbformat.read(IPYNB, as_version=4)
-    client = nbclient.NotebookClient(
-        nb, timeout=TIMEOUT_S, kernel_name="python3", resources={"metadata": {"path": str(NB_DIR)}}
-    )
-    client.execute()
-    errors = [o for c in nb.cells for o in c.get("outputs", []) if o.get("output_type") == "error"]
-    assert not errors
+    nb = execute("bound_check", NB_DIR)
     s = _summary(nb)
     assert s["fast"] is True
     _check_verdicts(s)
-    images = [o for c in nb.cells for o in c.get("outputs", []) if "image/png" in o.get("data", {})]
-    assert len(images) == 3
+    assert len(images(nb)) == 3
