@@ -125,6 +125,20 @@ def _initial(batch):
     return np.array([1.249, 0.316, 0.1]) + spread * np.ones(3)
 
 
+def _open_loop_row(run, q0, repeats, batch, steps, variant):
+    """Time ``run(q0)``; return its result row and the final (q, q̇) for the agreement check."""
+    compile_s, run_s, out = _timed(run, (q0,), repeats)
+    row = dict(
+        workload="open loop (plant only)",
+        variant=variant,
+        batch=batch,
+        rollout_steps_per_s=batch * steps / run_s,
+        compile_s=compile_s,
+        run_s=run_s,
+    )
+    return row, np.concatenate([np.asarray(out[0]), np.asarray(out[1])], axis=1)
+
+
 def open_loop_jax(kind, batch, steps, dtype, repeats):
     if kind == "analytic":
         plant, p = RTZ, RTZ.default_params()
@@ -145,15 +159,7 @@ def open_loop_jax(kind, batch, steps, dtype, repeats):
 
         return jax.vmap(one)(q0)
 
-    compile_s, run_s, out = _timed(run, (q0,), repeats)
-    return dict(
-        workload="open loop (plant only)",
-        variant=f"{kind} plant, ZOH {SUBSTEPS} substeps",
-        batch=batch,
-        rollout_steps_per_s=batch * steps / run_s,
-        compile_s=compile_s,
-        run_s=run_s,
-    ), np.concatenate([np.asarray(out[0]), np.asarray(out[1])], axis=1)
+    return _open_loop_row(run, q0, repeats, batch, steps, f"{kind} plant, ZOH {SUBSTEPS} substeps")
 
 
 def open_loop_mjx_step(batch, steps, dtype, repeats):
@@ -177,15 +183,7 @@ def open_loop_mjx_step(batch, steps, dtype, repeats):
 
         return jax.vmap(one)(q0)
 
-    compile_s, run_s, out = _timed(run, (q0,), repeats)
-    return dict(
-        workload="open loop (plant only)",
-        variant=f"raw mjx.step, h = Δt/{SUBSTEPS}",
-        batch=batch,
-        rollout_steps_per_s=batch * steps / run_s,
-        compile_s=compile_s,
-        run_s=run_s,
-    ), np.concatenate([np.asarray(out[0]), np.asarray(out[1])], axis=1)
+    return _open_loop_row(run, q0, repeats, batch, steps, f"raw mjx.step, h = Δt/{SUBSTEPS}")
 
 
 def open_loop_c(batch, steps, nthread, repeats):
