@@ -54,7 +54,7 @@ _PLANES = {"xy": (0, 1, 2), "yz": (1, 2, 0), "xz": (0, 2, 1)}
 
 def _embed(center, plane, u, v):
     i, j, _ = _PLANES[plane]
-    c = jnp.asarray(center, dtype=jnp.float64)
+    c = jnp.asarray(np.asarray(center, dtype=np.float64))
     return c.at[i].add(u).at[j].add(v)
 
 
@@ -134,8 +134,8 @@ class JointCosine:
             )
 
     def joints(self, t):
-        q0 = jnp.asarray(self.q0, dtype=jnp.float64)
-        A = jnp.asarray(self.amplitude, dtype=jnp.float64)
+        q0 = jnp.asarray(np.asarray(self.q0, dtype=np.float64))
+        A = jnp.asarray(np.asarray(self.amplitude, dtype=np.float64))
         return q0 + A * (1 - jnp.cos(2 * np.pi * t / self.T)) / 2
 
 
