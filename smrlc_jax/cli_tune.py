@@ -438,6 +438,7 @@ def build(setup: Setup):
             n_samples=setup.n_heldout,
             seed=setup.seed,
             start=setup.n_train,
+            disturbance=cfg.disturbance,  # None whenever spec is set (refused in setup); kept equal to training's
         )
     problem = tune.Problem(
         experiment=exp,

@@ -138,7 +138,7 @@ def free_memory_bytes(device) -> int | None:
         with open("/proc/meminfo") as f:
             for line in f:
                 if line.startswith("MemAvailable:"):
-                    n_cpu = max(1, sum(d.platform == "cpu" for d in jax.devices("cpu")))
+                    n_cpu = max(1, len(jax.local_devices(backend="cpu")))
                     return int(line.split()[1]) * 1024 // n_cpu
     except OSError:
         pass
@@ -195,12 +195,26 @@ class Runner:
         if not 0 < m <= self.chunk:
             raise ValueError(f"{m} indices for a chunk of {self.chunk}")
         padded = np.concatenate([indices, np.full(self.chunk - m, -1)]).astype(np.int32)
-        idx = jax.device_put(padded, self._sharding)
+        if self._sharding.is_fully_addressable:
+            idx = jax.device_put(padded, self._sharding)
+        else:  # a mesh over several processes: each gives its own devices' indices
+            idx = jax.make_array_from_callback(padded.shape, self._sharding, lambda s: padded[s])
         args = (self.spec, gains, amplitudes, plant_params, nominal_params, key, idx)
-        metrics, diverged = self._compiled(*args)
-        metrics, diverged = jax.device_get((metrics, diverged))
+        out = self._compiled(*args)
+        if not self._sharding.is_fully_addressable:  # every process gets every sample's result
+            out = _replicate(out, self.mesh)
+        metrics, diverged = jax.device_get(out)
         metrics = Metrics(*(np.asarray(x)[:m] for x in metrics))
         return Batch(metrics, np.asarray(diverged)[:m], indices)
+
+
+def _replicate(tree, mesh: Mesh):
+    """``tree`` (arrays sharded over a mesh of several processes) gathered onto every device."""
+    return jax.jit(_identity, out_shardings=NamedSharding(mesh, P()))(tree)
+
+
+def _identity(x):
+    return x
 
 
 def _memory(compiled) -> int | None:
@@ -257,6 +271,11 @@ def make_runner(
     if given or runner.bytes_per_chunk is None:
         return runner
     free = free_memory_bytes(runner.mesh.devices.flat[0])
+    if jax.process_count() > 1:  # one chunk size for all processes: the least free memory
+        from smrlc_jax.distributed import gather_rows
+
+        free = gather_rows(np.array([-1 if free is None else free], np.int64))[:, 0]
+        free = None if (free < 0).any() else int(free.min())
     budget = None if free is None else MEMORY_FRACTION * free  # both per device
     if budget is not None and runner.bytes_per_chunk > budget:
         unit = runner.group * runner.n_devices

@@ -15,6 +15,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+import os as _os
 
 from smrlc_jax import trajectory as traj
 from smrlc_jax.control import feedback
@@ -374,8 +375,9 @@ def simulate(
             x_r, r, mn_r, tn_r = xr
             return learning_step(st, (x_r, r, (mn_r, tn_r)), t_off, kb)
 
+        body_fn = _ck(body, "step")
         (c, acc, window), out = jax.lax.scan(
-            body, (c, acc, window), (x_b, jnp.arange(R), mn, tn), unroll=exp.unroll
+            body_fn, (c, acc, window), (x_b, jnp.arange(R), mn, tn), unroll=exp.unroll
         )
         C_rot = C_rot.at[:B].set(window)
         if law.leakage > 0 and C_rot.shape[0] > B:  # the rest decays as the window did
@@ -384,7 +386,22 @@ def simulate(
             C_rot = jnp.roll(C_rot, -lay.shift, axis=0)
         return (c, acc, C_rot, t_off, kp), out
 
-    block_fn = jax.checkpoint(block) if exp.remat else block
+    _levels = set((_os.environ.get("SMRLC_REMAT") or ("block" if exp.remat else "")).split("+")) - {""}
+    _pol = _os.environ.get("SMRLC_POLICY", "")
+
+    def _ck(f, level):
+        if level not in _levels:
+            return f
+        pol = None
+        if _pol == "nothing":
+            pol = jax.checkpoint_policies.nothing_saveable
+        elif _pol == "dots":
+            pol = jax.checkpoint_policies.dots_saveable
+        elif _pol == "everything":
+            pol = jax.checkpoint_policies.everything_saveable
+        return jax.checkpoint(f, policy=pol)
+
+    block_fn = _ck(block, "block")
 
     def period(state, p):
         c, C_rot = state
@@ -415,7 +432,7 @@ def simulate(
     c0 = _Carry(q=q0, qd=qd0, e_prev=e0, xi=zeros, u_prev=zeros, S_acc=zeros, w_hat=zeros)
     C0 = jnp.zeros((M, n), dtype) if init_coeffs is None else jnp.asarray(init_coeffs, dtype)
     C_rot0 = jnp.roll(C0, lay.h, axis=0) if lay.h else C0
-    (c_end, C_rot), (met, out) = jax.lax.scan(period, (c0, C_rot0), jnp.arange(P))
+    (c_end, C_rot), (met, out) = jax.lax.scan(_ck(period, "period"), (c0, C_rot0), jnp.arange(P))
     coeffs = jnp.roll(C_rot, -lay.h, axis=0) if lay.h else C_rot
     finite = (
         jnp.all(jnp.isfinite(met.max_abs_error))
