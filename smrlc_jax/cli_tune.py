@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from smrlc_jax.config import ConfigError
+from smrlc_jax.validate import ConfigError, check_keys, choice, number
 
 OUT_ROOT = "results/tune"
 OUTPUTS = (
@@ -125,32 +125,11 @@ def _sub(table: dict, key: str, where: str) -> dict:
 
 
 def _keys(table: dict, where: str) -> None:
-    unknown = sorted(set(table) - TABLES[where])
-    if unknown:
-        raise ConfigError(
-            f"unknown key(s) {', '.join(f'[{where}].{k}' for k in unknown)}; "
-            f"allowed in [{where}]: {sorted(TABLES[where])}"
-        )
+    check_keys(where, table, TABLES[where])
 
 
-def _num(where, value, *, positive=False, nonneg=False, integer=False, allow_inf=False):
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ConfigError(f"{where} = {value!r} must be a number")
-    if integer and not float(value).is_integer():
-        raise ConfigError(f"{where} = {value!r} must be a whole number")
-    if math.isnan(value) or (math.isinf(value) and not allow_inf):
-        raise ConfigError(f"{where} = {value!r} must be finite")
-    if positive and value <= 0:
-        raise ConfigError(f"{where} = {value!r} must be > 0")
-    if nonneg and value < 0:
-        raise ConfigError(f"{where} = {value!r} must be ≥ 0")
-    return int(value) if integer else float(value)
-
-
-def _choice(where, value, allowed):
-    if value not in allowed:
-        raise ConfigError(f"{where} = {value!r}; allowed: {list(allowed)}")
-    return value
+_num = number
+_choice = choice
 
 
 def _per_joint(where, value, n, *, positive=True):

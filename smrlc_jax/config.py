@@ -33,14 +33,11 @@ from smrlc_jax.disturbance import Disturbance
 from smrlc_jax.gains import GAIN_NAMES, Gains, make_gains
 from smrlc_jax.plants import PLANTS
 from smrlc_jax.sim import Experiment
+from smrlc_jax.validate import ConfigError, check_keys, choice, number, numeric_array
 
 DATA_DIR = Path(__file__).resolve().parent / "data"
 EXPERIMENTS_DIR = DATA_DIR / "experiments"
 DEFAULT_CONFIG = EXPERIMENTS_DIR / "rtz_circle.toml"
-
-
-class ConfigError(ValueError):
-    """A bad config value; the message names the key and what is allowed."""
 
 
 SECTIONS = {
@@ -91,33 +88,15 @@ class Config:
 
 
 def _check_keys(section: str, table: dict, allowed: set[str]) -> None:
-    unknown = sorted(set(table) - allowed)
-    if unknown:
-        raise ConfigError(
-            f"unknown key(s) {', '.join(f'[{section}].{k}' for k in unknown)}; "
-            f"allowed in [{section}]: {sorted(allowed)}"
-        )
+    check_keys(section, table, allowed)
 
 
-def _num(section, key, value, *, positive=False, nonneg=False, integer=False):
-    where = f"[{section}].{key}"
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ConfigError(f"{where} = {value!r} must be a number")
-    if integer and (not float(value).is_integer()):
-        raise ConfigError(f"{where} = {value!r} must be a whole number")
-    if not np.isfinite(value):
-        raise ConfigError(f"{where} = {value!r} must be finite")
-    if positive and value <= 0:
-        raise ConfigError(f"{where} = {value!r} must be > 0")
-    if nonneg and value < 0:
-        raise ConfigError(f"{where} = {value!r} must be ≥ 0")
-    return int(value) if integer else float(value)
+def _num(section, key, value, **kw):
+    return number(f"[{section}].{key}", value, **kw)
 
 
 def _choice(section, key, value, allowed):
-    if value not in allowed:
-        raise ConfigError(f"[{section}].{key} = {value!r}; allowed: {list(allowed)}")
-    return value
+    return choice(f"[{section}].{key}", value, allowed)
 
 
 def _params_from(section: str, table: dict, defaults) -> Any:
@@ -407,16 +386,7 @@ def _disturbance_from(table: dict, n: int) -> Disturbance | None:
     out = {}
     vectors = ("q0_offset", "torque_noise_std", "meas_noise_std", "quantization")
     for k, v in table.items():
-        try:
-            if any(isinstance(x, str | bool) for x in np.ravel(np.asarray(v, dtype=object))):
-                raise ValueError(v)
-            arr = np.asarray(v, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ConfigError(
-                f"[disturbance].{k} = {v!r} must be a number or a list of numbers"
-            ) from None
-        if not np.all(np.isfinite(arr)):
-            raise ConfigError(f"[disturbance].{k} = {v!r} must be finite")
+        arr = numeric_array(f"[disturbance].{k}", v)
         if k in ("torque_noise_std", "meas_noise_std", "quantization") and np.any(arr < 0):
             raise ConfigError(f"[disturbance].{k} = {v!r} must be ≥ 0")
         per_joint = k not in ("step_times",)

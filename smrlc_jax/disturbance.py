@@ -38,6 +38,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from smrlc_jax.validate import numeric_array
+
 
 class Disturbance(NamedTuple):
     q0_offset: jnp.ndarray | None = None
@@ -129,20 +131,7 @@ class Dist:
             )
         arrays = {}
         for k in names:
-            v = params[k]
-            if isinstance(v, bool | str) or (
-                isinstance(v, list | tuple) and any(isinstance(x, bool | str) for x in np.ravel(v))
-            ):
-                raise ValueError(f"{kind}.{k} = {v!r} must be a number or a list of numbers")
-            try:
-                a = np.asarray(v, dtype=np.float64)
-            except (TypeError, ValueError):
-                raise ValueError(
-                    f"{kind}.{k} = {v!r} must be a number or a list of numbers"
-                ) from None
-            if not np.all(np.isfinite(a)):
-                raise ValueError(f"{kind}.{k} = {v!r} must be finite")
-            arrays[k] = a
+            arrays[k] = numeric_array(f"{kind}.{k}", params[k], error=ValueError)
         if kind == "normal" and np.any(arrays["std"] < 0):
             raise ValueError(f"normal.std = {params['std']!r} must be ≥ 0 (a standard deviation)")
         if kind == "lognormal":
