@@ -1,23 +1,69 @@
 #!/usr/bin/env bash
-# One device call: environment, the GPU benchmark of this tree (and of an older tree in .old/,
-# if present, for a same-machine ratio), then the closed-loop tests on the GPU.
-# Writes JSON and logs under $OUT (or ./gpu_out). BATCHES=... chooses the batch sizes.
+# One device call: environment, then the GPU steps named in STEPS (default: all), each under its
+# own timeout, writing JSON and logs under $OUT (or ./gpu_out).
+#   xla    the XLA closed-loop benchmark of this tree (and of an older tree in .old/, if present,
+#          for a same-machine ratio); BATCHES=... chooses the batch sizes
+#   fused  the Pallas kernel: self-check against simulate on the GPU, then its benchmark against
+#          the XLA path in the same process (FUSED_BATCHES, FUSED_BS)
+#   mjx    the MJX plant against the analytic plant (needs mujoco + mujoco-mjx: carry the wheels
+#          in WHEELS=dir, installed into /tmp/site)
+#   scale  rollout-steps/s against batch, N and joints
+#   tests  tests/test_sim.py and tests/test_fused.py on the GPU (TESTS=... to choose)
+# Example: STEPS="fused mjx" WHEELS=results/whl312 bash benchmarks/gpu_run.sh
 set -u
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1
 ROOT=$PWD
+STEPS=${STEPS:-"fused xla mjx scale tests"}
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv | tee "$OUT/gpu.txt"
 python -c "import jax, numpy; print('jax', jax.__version__, 'numpy', numpy.__version__, jax.devices())" | tee -a "$OUT/gpu.txt"
+if [ -n "${WHEELS:-}" ] && [ -d "$WHEELS" ]; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+    --target /tmp/site "$WHEELS"/*.whl > "$OUT/wheels.log" 2>&1 && export PYTHONPATH=/tmp/site
+  tail -n 2 "$OUT/wheels.log"
+fi
+export PYTHONPATH=$ROOT${PYTHONPATH:+:$PYTHONPATH}
+has() { case " $STEPS " in *" $1 "*) return 0;; *) return 1;; esac; }
+stamp() { echo "== $1 $(date +%T)"; }
+
 run_bench() {  # tree label
-  (cd "$1" && PYTHONPATH=$1 timeout 240 python -m benchmarks --json --skip-baselines --rtol 1e-6 \
+  (cd "$1" && PYTHONPATH=$1${PYTHONPATH:+:$PYTHONPATH} timeout 240 python -m benchmarks --json --skip-baselines --rtol 1e-6 \
      --loop unrolled --batches "${BATCHES:-65536,262144}" > "$OUT/bench_$2.json" 2> "$OUT/bench_$2.log")
   tail -n 2 "$OUT/bench_$2.log"
 }
-run_bench "$ROOT" current
-[ -d "$ROOT/.old/smrlc_jax" ] && run_bench "$ROOT/.old" old
-if python -c "import pytest" 2>/dev/null; then
-  PYTHONPATH=$ROOT timeout ${TEST_TIMEOUT:-200} python -m pytest -q -x -p no:cacheprovider tests/test_sim.py \
-    > "$OUT/pytest_gpu.log" 2>&1; tail -n 3 "$OUT/pytest_gpu.log"
-else
-  echo "pytest not installed on this machine: GPU tests skipped" | tee "$OUT/pytest_gpu.log"
+if has fused; then
+  stamp fused-selftest
+  timeout 200 python -m benchmarks.bench_fused --selftest --json > "$OUT/fused_selftest.json" 2> "$OUT/fused_selftest.log"
+  echo "rc=$?"; tail -n 15 "$OUT/fused_selftest.log"
+  stamp fused-bench
+  timeout "${FUSED_TIMEOUT:-360}" python -m benchmarks.bench_fused --json --periods 2 \
+    --batches "${FUSED_BATCHES:-65536,262144}" --block-size "${FUSED_BS:-128,256}" \
+    --tanh "${FUSED_TANH:-native,exp}" > "$OUT/bench_fused.json" 2> "$OUT/bench_fused.log"
+  echo "rc=$?"; tail -n 15 "$OUT/bench_fused.log"; head -c 3000 "$OUT/bench_fused.json"; echo
 fi
+if has xla; then
+  stamp xla
+  run_bench "$ROOT" current
+  [ -d "$ROOT/.old/smrlc_jax" ] && run_bench "$ROOT/.old" old
+fi
+if has mjx; then
+  stamp mjx
+  timeout 300 python -m benchmarks.bench_mjx --batches "${MJX_BATCHES:-1,4096,65536}" --threads 1,16 \
+    --out "$OUT/bench_mjx_gpu.json" > "$OUT/bench_mjx.log" 2>&1
+  echo "rc=$?"; tail -n 25 "$OUT/bench_mjx.log"
+fi
+if has scale; then
+  stamp scale
+  timeout 300 python -m benchmarks.bench_scale --json --out "$OUT/scale" > "$OUT/scale_gpu.json" 2> "$OUT/scale.log"
+  echo "rc=$?"; tail -n 25 "$OUT/scale.log"
+fi
+if has tests; then
+  stamp tests
+  if python -c "import pytest" 2>/dev/null; then
+    timeout "${TEST_TIMEOUT:-200}" python -m pytest -q -x -p no:cacheprovider ${TESTS:-tests/test_fused.py tests/test_sim.py} \
+      > "$OUT/pytest_gpu.log" 2>&1; tail -n 3 "$OUT/pytest_gpu.log"
+  else
+    echo "pytest not installed on this machine: GPU tests skipped" | tee "$OUT/pytest_gpu.log"
+  fi
+fi
+stamp done

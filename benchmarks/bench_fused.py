@@ -1,0 +1,276 @@
+"""The fused Pallas kernel (``smrlc_jax.fused``) against the XLA path, in one invocation.
+
+    python -m benchmarks.bench_fused --selftest             # small comparisons, any backend
+    python -m benchmarks.bench_fused --batches 65536,262144 --periods 2 --block-size 128,256 --json
+    python -m benchmarks.bench_fused --batches 8 --periods 1 --json    # CPU smoke (interpret mode)
+
+The paper's experiment (data/experiments/rtz_circle.toml: R-θ-Z, SMRLC, nodal law N = 100,
+Δt = 1 ms, 4 semi-implicit Euler substeps, a = 5, sgn reaching), float32, the batch being a
+friction scale s ∈ [0.5, 1.5] (b and F_c per rollout, as ``python -m benchmarks``). Per batch:
+the XLA path (``jax.jit(jax.vmap(simulate))``, loop 'unrolled' on a GPU) and the fused kernel
+for each block size (and tanh variant) run the same rollouts; their metrics are compared (max
+relative difference per metric, against float32 tolerances: both are float32 runs whose sgn
+chattering amplifies last-bit differences) and each is timed: compile_s is the first call
+minus the best of ``--repeats`` further calls, rollout-steps/s = batch × steps / best.
+On a CPU the kernel runs in Pallas' interpret mode (a smoke test, not a benchmark).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from smrlc_jax import config
+from smrlc_jax.fused import default_interpret, simulate_fused
+from smrlc_jax.sim import simulate
+
+# Float32 agreement (fused vs XLA, both float32), max relative difference over rollouts and
+# periods. The simulator's float32 runs sit ~4e-3 from float64 on per-joint max/rms errors and
+# ~1e-4 on the end-effector error (tests/test_sim.py, tests/test_fused.py); allow that from
+# both sides with margin. max|u| and rms s move with single sgn(s) flips (u jumps by 2Q), so
+# they get more room.
+F32_RTOL = {
+    "max_abs_error": 2e-2,
+    "rms_error": 2e-2,
+    "rms_s": 5e-2,
+    "max_abs_torque": 5e-2,
+    "ee_max_error": 2e-3,
+}
+F64_RTOL = 1e-8  # float64 kernel vs float64 XLA (GPU: each compiler contracts FMAs its own way)
+COMPARED = tuple(F32_RTOL)
+
+
+def _log(msg):
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _setup(periods, dtype="float32", loop="auto", **sections):
+    cfg = config.load(experiment={"periods": periods, "dtype": dtype}, **sections)
+    return cfg, dataclasses.replace(cfg.experiment, loop=loop)
+
+
+def _friction_batch(cfg, batch):
+    """Plant parameters with b and F_c scaled per rollout (the rest shared), and vmap axes."""
+    s = jnp.linspace(0.5, 1.5, batch)[:, None]
+    p = cfg.plant_params
+    params = p._replace(b=jnp.asarray(p.b) * s, Fc=jnp.asarray(p.Fc) * s)
+    axes = type(p)(*[0 if f in ("b", "Fc") else None for f in p._fields])
+    return params, axes
+
+
+def _xla_fn(cfg, exp, axes):
+    def run(p):
+        res = jax.vmap(
+            lambda pi: simulate(exp, cfg.gains, pi, cfg.nominal_params), in_axes=(axes,)
+        )(p)
+        return res.metrics, res.diverged
+
+    return jax.jit(run)
+
+
+def _fused_fn(cfg, exp, **kw):
+    def run(p):
+        res = simulate_fused(exp, cfg.gains, p, cfg.nominal_params, **kw)
+        return res.metrics, res.diverged
+
+    return jax.jit(run)
+
+
+def _time(fn, arg, steps, repeats):
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(arg))
+    first = time.perf_counter() - t0
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(arg))
+        best = min(best, time.perf_counter() - t0)
+    timing = {
+        "rollout_steps_per_s": steps / best,
+        "run_s": best,
+        "compile_s": max(first - best, 0.0),
+    }
+    return timing, jax.tree_util.tree_map(np.asarray, out)
+
+
+def _rel_diff(a, b):
+    """Max over entries of |a − b| / |b| (entries where both are 0 count as 0)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    d = np.abs(a - b)
+    scale = np.abs(b)
+    r = np.where(d == 0, 0.0, d / np.where(scale == 0, 1.0, scale))
+    return float(np.max(r)) if r.size else 0.0
+
+
+def compare(out, ref, rtol):
+    """Max relative differences per metric (and their 99th percentiles over rollouts), the
+    number of rollouts whose diverged flags differ, and whether all are within ``rtol``."""
+    (met, div), (met_r, div_r) = out, ref
+    d = {name: _rel_diff(getattr(met, name), getattr(met_r, name)) for name in COMPARED}
+    for name in COMPARED:
+        a = np.asarray(getattr(met, name), np.float64)
+        b = np.asarray(getattr(met_r, name), np.float64)
+        r = np.abs(a - b) / np.where(b == 0, 1.0, np.abs(b))
+        d[f"{name}_p99"] = float(np.percentile(r.reshape(r.shape[0], -1).max(axis=1), 99))
+    d["diverged_mismatch"] = int(np.sum(np.asarray(div) != np.asarray(div_r)))
+    tol = rtol if isinstance(rtol, dict) else dict.fromkeys(COMPARED, rtol)
+    ok = d["diverged_mismatch"] == 0 and all(d[n] <= tol[n] for n in COMPARED)
+    d["agree"] = bool(ok)
+    return d
+
+
+def selftest(block_size=32):
+    """Fused kernel vs XLA on the default backend: the small experiment of the tests in float32
+    and float64, and the paper's experiment for one period in float32. Returns (ok, report)."""
+    report, ok = {}, True
+    small = {
+        "timing": {"dt": 0.002, "substeps": 2},
+        "trajectory": {"T": 2.0, "v_max": 0.4},
+        "learning": {"N": 20},
+    }
+    batch = block_size + 8  # padding, two programs
+    cases = [
+        ("small_f32", 2, "float32", small, {}),
+        ("small_f32_exp_fast", 2, "float32", small, {"tanh": "exp", "fast_math": True}),
+        ("small_f64", 2, "float64", small, {}),
+        ("paper_f32", 1, "float32", {}, {}),
+    ]
+    for name, periods, dtype, sections, kw in cases:
+        t0 = time.perf_counter()
+        with jax.enable_x64(dtype == "float64"):
+            cfg, exp = _setup(periods, dtype, **sections)
+            params, axes = _friction_batch(cfg, batch)
+            ref = jax.tree_util.tree_map(np.asarray, _xla_fn(cfg, exp, axes)(params))
+            out = jax.tree_util.tree_map(
+                np.asarray, _fused_fn(cfg, exp, block_size=block_size, **kw)(params)
+            )
+            d = compare(out, ref, F64_RTOL if dtype == "float64" else F32_RTOL)
+        d["wall_s"] = time.perf_counter() - t0
+        report[name] = d
+        ok = ok and d["agree"]
+        _log(
+            f"selftest {name}: "
+            + ", ".join(
+                f"{k} {v:.2e}" if isinstance(v, float) else f"{k} {v}" for k, v in d.items()
+            )
+        )
+    return ok, report
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.bench_fused")
+    ap.add_argument("--batches", default=None, help="comma-separated batch sizes")
+    ap.add_argument("--periods", type=int, default=None, help="periods per rollout (default 2)")
+    ap.add_argument("--block-size", default="128", help="comma-separated block sizes (powers of 2)")
+    ap.add_argument("--num-warps", type=int, default=None, help="Triton warps (default BS/32)")
+    ap.add_argument("--tanh", default="native", help="comma-separated: native, exp, approx")
+    ap.add_argument("--fast-math", action="store_true", help="reciprocals for constant divisors")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--skip-xla", action="store_true", help="time the fused kernel only")
+    ap.add_argument("--selftest", action="store_true", help="only the small comparisons")
+    ap.add_argument(
+        "--json", action="store_true", help="one JSON object on stdout (logs on stderr)"
+    )
+    args = ap.parse_args(argv)
+    backend = jax.default_backend()
+    dev = jax.devices()[0]
+    interpret = default_interpret()
+    out = {
+        "date": time.strftime("%Y-%m-%d"),
+        "jax": jax.__version__,
+        "backend": backend,
+        "device": getattr(dev, "device_kind", str(dev)),
+        "interpret": interpret,
+        "dtype": "float32",
+        "methods": {},
+        "agreement": {},
+    }
+    _log(f"device {out['device']} ({backend}), jax {jax.__version__}, interpret mode {interpret}")
+    if args.selftest:
+        ok, out["selftest"] = selftest()
+        out["selftest_ok"] = ok
+        print(json.dumps(out) if args.json else ("selftest passed" if ok else "selftest FAILED"))
+        return 0 if ok else 1
+    periods = args.periods or 2
+    default_batches = [8] if interpret else [65536, 262144]
+    batches = [int(b) for b in args.batches.split(",")] if args.batches else default_batches
+    block_sizes = [int(b) for b in args.block_size.split(",")]
+    tanhs = args.tanh.split(",")
+    loop = "auto" if backend == "cpu" else "unrolled"
+    cfg, exp = _setup(periods, loop=loop)
+    steps_per_rollout = periods * exp.steps_per_period
+    out.update(
+        periods=periods,
+        steps_per_rollout=steps_per_rollout,
+        xla_loop=exp.loop,
+        fast_math=args.fast_math,
+        num_warps=args.num_warps,
+    )
+    all_ok = True
+    for batch in batches:
+        params, axes = _friction_batch(cfg, batch)
+        steps = batch * steps_per_rollout
+        ref = None
+        if not args.skip_xla:
+            t, ref = _time(_xla_fn(cfg, exp, axes), params, steps, args.repeats)
+            out["methods"][f"xla/{batch}"] = t
+            _log(
+                f"xla batch {batch}: {t['rollout_steps_per_s']:.3g} rollout-steps/s, "
+                f"compile {t['compile_s']:.1f} s"
+            )
+        for bs in block_sizes:
+            for th in tanhs:
+                key = f"fused_bs{bs}" + ("" if th == "native" else f"_{th}")
+                fn = _fused_fn(
+                    cfg,
+                    exp,
+                    block_size=bs,
+                    num_warps=args.num_warps,
+                    tanh=th,
+                    fast_math=args.fast_math,
+                )
+                try:
+                    t, res = _time(fn, params, steps, args.repeats)
+                except Exception as e:  # report and go on with the other variants
+                    out["methods"][f"{key}/{batch}"] = {"error": f"{type(e).__name__}: {e}"[:2000]}
+                    _log(f"{key} batch {batch}: FAILED {type(e).__name__}: {str(e)[:500]}")
+                    all_ok = False
+                    continue
+                out["methods"][f"{key}/{batch}"] = t
+                msg = (
+                    f"{key} batch {batch}: {t['rollout_steps_per_s']:.3g} rollout-steps/s, "
+                    f"compile {t['compile_s']:.1f} s"
+                )
+                if ref is not None:
+                    d = compare(res, ref, F32_RTOL)
+                    out["agreement"][f"{key}/{batch}"] = d
+                    all_ok = all_ok and d["agree"]
+                    msg += "; vs xla (max rel): " + ", ".join(f"{k} {d[k]:.2e}" for k in COMPARED)
+                    msg += f", agree {d['agree']}"
+                    x = out["methods"][f"xla/{batch}"]["rollout_steps_per_s"]
+                    t["speedup_vs_xla"] = t["rollout_steps_per_s"] / x
+                _log(msg)
+    out["all_ok"] = all_ok
+    if args.json:
+        print(json.dumps(out))
+    else:
+        for k, v in out["methods"].items():
+            if "error" in v:
+                print(f"{k:32s} FAILED")
+            else:
+                print(
+                    f"{k:32s} {v['rollout_steps_per_s']:10.3g} rollout-steps/s   "
+                    f"compile {v['compile_s']:6.1f} s"
+                )
+    return 0 if all_ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
