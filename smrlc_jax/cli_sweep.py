@@ -16,11 +16,19 @@ Writes into ``--out`` (default ``results/sweep/<name>``):
 
 Finished chunks are kept in ``<out>/partial/`` while the sweep runs; after Ctrl-C, ``--resume``
 continues from them.
+
+``--distributed`` (with ``--coordinator``, ``--num-processes``, ``--process-id``, or JAX's
+environment variables, or a SLURM job) runs one sweep over the devices of several processes
+(``smrlc_jax.distributed``): every process computes its devices' share of each chunk, every
+process receives the whole chunk, and process 0 alone writes ``--out`` (the same files as a
+one-process run, the same numbers bit for bit) and the partial chunks; ``--resume`` works the
+same way, from process 0's ``partial/``.
 """
 
 from __future__ import annotations
 
 import io
+import json
 import os
 import re
 import shlex
@@ -53,6 +61,52 @@ def add_arguments(p) -> None:
         help="split the CPU into this many devices (default: one per core; "
         "ignored on GPU; the results do not depend on it)",
     )
+    g = p.add_argument_group(
+        "several processes (jax.distributed; README: Running on a cluster)",
+        "start the same command in every process, each with its own --process-id; "
+        "process 0 writes the results",
+    )
+    g.add_argument(
+        "--distributed",
+        action="store_true",
+        help="one sweep over the devices of all processes (implied by the three options below)",
+    )
+    g.add_argument(
+        "--coordinator",
+        metavar="HOST:PORT",
+        help="process 0's host and a free port (default: $JAX_COORDINATOR_ADDRESS, or SLURM's)",
+    )
+    g.add_argument(
+        "--num-processes",
+        type=int,
+        metavar="N",
+        help="how many processes (default: $JAX_NUM_PROCESSES, or SLURM's)",
+    )
+    g.add_argument(
+        "--process-id",
+        type=int,
+        metavar="I",
+        help="this process, 0 to N-1 (default: $JAX_PROCESS_ID, or SLURM's)",
+    )
+    g.add_argument(
+        "--distributed-timeout",
+        type=float,
+        metavar="S",
+        help="seconds to wait for all processes to connect (default 300)",
+    )
+
+
+def _distributed_settings(args):
+    """The ``jax.distributed`` settings of a --distributed run (None otherwise), checked."""
+    from smrlc_jax import distributed
+    from smrlc_jax.config import ConfigError
+
+    flags = (args.coordinator, args.num_processes, args.process_id)
+    if not args.distributed and all(v is None for v in flags):
+        if args.distributed_timeout is not None:
+            raise ConfigError("--distributed-timeout needs --distributed")
+        return None
+    return distributed.resolve(*flags, timeout_s=args.distributed_timeout)
 
 
 def _use_cpu_cores(n: int | None) -> None:
@@ -89,19 +143,28 @@ def _load_batch(path: Path):
         return Batch(Metrics(*(z[k] for k in Metrics._fields)), z["diverged"], z["index"])
 
 
-def _resume_command(args, out: Path) -> str:
+def _resume_command(args, out: Path, dist=None) -> str:
     parts = ["smrlc", "sweep", "--config", args.config, "--out", str(out)]
-    for flag in ("samples", "seed", "chunk"):
+    for flag in ("samples", "seed", "chunk", "cpu_devices"):
         v = getattr(args, flag)
         if v is not None:
-            parts += [f"--{flag}", str(v)]
-    return shlex.join(parts + ["--resume"])
+            parts += [f"--{flag.replace('_', '-')}", str(v)]
+    cmd = shlex.join(parts + ["--resume"])
+    if dist is None:
+        return cmd
+    extra = ["--distributed"]
+    for flag in ("coordinator", "num_processes"):
+        v = getattr(args, flag)
+        if v is not None:
+            extra += [f"--{flag.replace('_', '-')}", str(v)]
+    return (
+        f"{cmd} {shlex.join(extra)}, in all {dist.num_processes} processes again "
+        "(each with its own process id)"
+    )
 
 
 def _prepare_out(args, cfg, out: Path) -> dict | None:
     """Check the output folder; return the saved state when resuming."""
-    import json
-
     from smrlc_jax.config import ConfigError
     from smrlc_jax.results import OutputExistsError, check_writable
 
@@ -167,27 +230,56 @@ class _Progress:
 
 
 def run(args) -> int:
-    _use_cpu_cores(args.cpu_devices)
-    import jax
-
-    from smrlc_jax import sweep
     from smrlc_jax.config import ConfigError
-    from smrlc_jax.results import write_json
 
     if args.cpu_devices is not None and args.cpu_devices < 1:
         raise ConfigError(f"--cpu-devices = {args.cpu_devices} must be ≥ 1")
-    cfg = sweep.load(args.config, samples=args.samples, seed=args.seed, chunk=args.chunk)
-    if cfg.base.experiment.dtype == "float64":
-        jax.config.update("jax_enable_x64", True)
+    dist = _distributed_settings(args)  # checked before anything starts
+    _use_cpu_cores(args.cpu_devices)
+    if dist is not None:
+        from smrlc_jax import distributed
+
+        distributed.initialize(dist)
+        shared = distributed.agreed  # an error in one process stops every process
+    else:
+        shared = lambda fn: fn()
+    import jax
+
+    from smrlc_jax import sweep
+    from smrlc_jax.results import write_json
+
+    leader = jax.process_index() == 0  # the process that writes (the only one without dist)
+
+    def load():
+        cfg = sweep.load(args.config, samples=args.samples, seed=args.seed, chunk=args.chunk)
+        if cfg.base.experiment.dtype == "float64":
+            jax.config.update("jax_enable_x64", True)
+        return cfg
+
+    cfg = shared(load)
+    if dist is not None:
+        from smrlc_jax import __version__
+
+        distributed.check_same(
+            "sweep (config, samples, seed or versions)",
+            f"{cfg.fingerprint()} smrlc_jax {__version__} jax {jax.__version__}",
+            "start every process with the same code, config, --samples and --seed",
+        )
     out = Path(args.out or f"results/sweep/{cfg.name}")
-    state = _prepare_out(args, cfg, out)
+    state = shared(lambda: _prepare_out(args, cfg, out) if leader else None)
+    dist_info = None
+    if dist is not None:
+        sent = json.dumps(state).encode() if leader else None
+        state = json.loads(distributed.broadcast_bytes(sent))  # process 0's partial results
+        dist_info = distributed.provenance(dist)
     if state is not None and args.chunk is None and state.get("chunk_requested") is not None:
         cfg = sweep.load(
             args.config, samples=args.samples, seed=args.seed, chunk=state["chunk_requested"]
         )
 
     exp = cfg.base.experiment
-    print(
+    say = print if leader else (lambda *a, **k: None)
+    say(
         f"{cfg.name}: {cfg.samples} samples × {len(cfg.points())} grid point(s) of "
         f"{exp.controller} on {exp.plant.name}, {exp.periods} periods of {exp.T} s "
         f"at dt = {exp.dt} s ({exp.dtype})"
@@ -196,8 +288,9 @@ def run(args) -> int:
     runner = sweep.make_runner(cfg)
     compile_s = time.perf_counter() - t0
     dev = runner.mesh.devices.flat[0]
-    print(
-        f"compiled in {compile_s:.1f} s; {runner.n_devices} {dev.platform} device(s), "
+    procs = f" in {jax.process_count()} processes" if dist is not None else ""
+    say(
+        f"compiled in {compile_s:.1f} s; {runner.n_devices} {dev.platform} device(s){procs}, "
         f"chunk {runner.chunk} samples"
         + (f" (XLA: {_size(runner.bytes_per_chunk)} per chunk)" if runner.bytes_per_chunk else "")
     )
@@ -208,48 +301,125 @@ def run(args) -> int:
         )
     part = out / PARTIAL
     n_chunks = sweep.n_chunks(cfg, runner)
-    total = n_chunks * len(cfg.points())
-    write_json(
-        part / STATE,
-        {"fingerprint": cfg.fingerprint(), "chunk": runner.chunk, "chunk_requested": cfg.chunk},
-    )
+    n_points = len(cfg.points())
+    total = n_chunks * n_points
+    saved = {"fingerprint": cfg.fingerprint(), "chunk": runner.chunk, "chunk_requested": cfg.chunk}
+    shared(lambda: write_json(part / STATE, saved) if leader else None)
     chunk_file = lambda p, c: part / f"p{p:04d}_c{c:05d}.npz"
-    resumed = sum(
-        chunk_file(p, c).is_file() for p in range(len(cfg.points())) for c in range(n_chunks)
+    have = np.array(
+        [[leader and chunk_file(p, c).is_file() for c in range(n_chunks)] for p in range(n_points)]
     )
+    if dist is not None:  # process 0's partial chunks, known to all
+        have = np.frombuffer(distributed.broadcast_bytes(have.tobytes() if leader else None), bool)
+        have = have.reshape(n_points, n_chunks)
+    resumed = int(have.sum())
     if resumed:
-        print(f"resuming: {resumed} of {total} chunks already done")
-    done = lambda p, c: _load_batch(chunk_file(p, c)) if chunk_file(p, c).is_file() else None
-    progress = _Progress(total, resumed, args.quiet)
+        say(f"resuming: {resumed} of {total} chunks already done")
+
+    def done(p, c):
+        if not have[p, c]:
+            return None
+        if dist is None:
+            return _load_batch(chunk_file(p, c))
+        return _load_batch(io.BytesIO(_read_on_leader(chunk_file(p, c), leader)))
+
+    progress = _Progress(total, resumed, args.quiet or not leader)
     timing = {"samples": 0, "run_s": 0.0, "t": time.perf_counter()}
 
     def on_chunk(p, c, batch):
-        _save_npz(chunk_file(p, c), _batch_arrays(batch))
+        shared(lambda: _save_npz(chunk_file(p, c), _batch_arrays(batch)) if leader else None)
         now = time.perf_counter()
         timing["run_s"] += now - timing["t"]
         timing["t"] = now
         timing["samples"] += batch.index.size
         progress.update(timing["samples"] / max(timing["run_s"], 1e-9))
+        if dist is not None and distributed.preempted():
+            raise _Preempted
 
+    restore = distributed.stop_on_interrupt() if dist is not None else (lambda: None)
     try:
-        batches = sweep.run(cfg, runner, done=done, on_chunk=on_chunk)
+        try:
+            batches = sweep.run(cfg, runner, done=done, on_chunk=on_chunk)
+        except jax.errors.JaxRuntimeError as err:
+            if dist is None:
+                raise
+            _collective_failed(args, err)
         progress.close()
-        _finish(args, cfg, runner, batches, out, compile_s, timing, resumed)
-    except KeyboardInterrupt:
+        if leader:
+            finish = lambda: _finish(
+                args, cfg, runner, batches, out, compile_s, timing, resumed, dist_info
+            )
+        else:
+            finish = lambda: None
+        shared(finish)
+    except (KeyboardInterrupt, _Preempted) as stop:
         progress.close()
-        kept = sum(
-            chunk_file(p, c).is_file() for p in range(len(cfg.points())) for c in range(n_chunks)
-        )
+        why, code = "interrupted", 130
+        if isinstance(stop, _Preempted) and not distributed.interrupted():
+            why, code = "stopped by SIGTERM (or by Ctrl-C in another process)", 143
+        if not leader:
+            print(f"\nprocess {jax.process_index()}: {why}", file=sys.stderr)
+            return code
+        kept = sum(chunk_file(p, c).is_file() for p in range(n_points) for c in range(n_chunks))
         print(
-            f"\ninterrupted: {kept} of {total} chunks done, kept in {part}/\n"
-            f"resume with: {_resume_command(args, out)}",
+            f"\n{why}: {kept} of {total} chunks done, kept in {part}/\n"
+            f"resume with: {_resume_command(args, out, dist)}",
             file=sys.stderr,
         )
-        return 130
+        return code
+    finally:
+        restore()
+    if not leader:
+        print(
+            f"process {jax.process_index()} of {jax.process_count()}: done; "
+            f"process 0 wrote the results ({out} on {dist_info['hosts'][0]})"
+        )
     return 0
 
 
-def _finish(args, cfg, runner, batches, out: Path, compile_s, timing, resumed) -> None:
+def _collective_failed(args, err) -> None:
+    """A collective failed (another process died): report it as ``smrlc`` reports an internal
+    error and exit 1 at once, instead of waiting at JAX's exit barrier for a process that is
+    gone (60 s, then JAX aborts)."""
+    from smrlc_jax import cli, distributed
+
+    try:
+        raise distributed.PeerError(
+            "a collective between the processes failed, most likely because another process "
+            f"stopped (see its output): {err}"
+        ) from err
+    except distributed.PeerError as peer:
+        code = cli._internal(args, peer)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
+class _Preempted(Exception):
+    """JAX's preemption service caught a SIGTERM: every process stops after the same chunk."""
+
+
+def _read_on_leader(path: Path, leader: bool) -> bytes:
+    """The bytes of ``path`` on process 0, sent to every process (a collective)."""
+    from smrlc_jax import distributed
+
+    data, err = None, None
+    if leader:
+        try:
+            data = path.read_bytes()
+        except OSError as e:
+            err, data = e, b""
+    data = distributed.broadcast_bytes(data)
+    if err is not None:
+        raise err
+    if not data:
+        raise distributed.PeerError(f"process 0 could not read its partial chunk {path.name}")
+    return data
+
+
+def _finish(
+    args, cfg, runner, batches, out: Path, compile_s, timing, resumed, dist_info=None
+) -> None:
     """Write summary.json, samples.npz and the figures; drop the partial chunks."""
     from smrlc_jax import sweep
     from smrlc_jax.results import provenance, write_json
@@ -268,7 +438,10 @@ def _finish(args, cfg, runner, batches, out: Path, compile_s, timing, resumed) -
         "chunk": runner.chunk,
         "devices": runner.n_devices,
         "group": runner.group,
+        "processes": 1 if dist_info is None else dist_info["processes"],
     }
+    if dist_info is not None:
+        summary["provenance"]["distributed"] = dist_info
     _save_npz(out / "samples.npz", _samples_arrays(cfg, batches))
     write_json(out / "summary.json", summary)
     if not args.no_plots:

@@ -12,12 +12,12 @@ forced CPU devices). The distributions' parameters enter as arguments, not const
 Chunks keep memory bounded: only the current chunk's carries live on the devices, and only
 metrics (no traces) come back. The same code runs on one CPU, one GPU and N devices of one host.
 
-Several hosts (not implemented, the path when one machine is not enough): start every process
-with ``jax.distributed.initialize()``; ``jax.devices()`` then lists every host's devices and the
-same mesh and program apply unchanged (SPMD). Two host-side lines of ``Runner.__call__`` change:
-the index chunk must become a global array (``jax.make_array_from_process_local_data``, each
-host giving its own devices' indices) instead of ``jax.device_put``, and the outputs must be
-gathered (``jax.experimental.multihost_utils.process_allgather``) instead of ``device_get``.
+Several processes (``smrlc_jax.distributed``, after ``jax.distributed.initialize()``):
+``jax.devices()`` lists every process's devices and the same mesh and program apply unchanged
+(SPMD). On such a mesh ``Runner.__call__`` builds the index chunk as a global array (each
+process giving its own devices' indices) and gathers each chunk's outputs onto every process;
+``make_runner`` sizes the chunk by the least free memory of all processes so that they all
+compile the same program. Results are the same bits as on one process (tested with two).
 """
 
 from __future__ import annotations
@@ -270,8 +270,9 @@ def make_runner(
     runner = Runner(exp, spec, args, chunk=chunk_, devices=devices, group=group)
     if given or runner.bytes_per_chunk is None:
         return runner
-    free = free_memory_bytes(runner.mesh.devices.flat[0])
-    if jax.process_count() > 1:  # one chunk size for all processes: the least free memory
+    mine = [d for d in runner.mesh.devices.flat if d.process_index == jax.process_index()]
+    free = free_memory_bytes(mine[0])
+    if runner.mesh.is_multi_process:  # one chunk size for all processes: the least free memory
         from smrlc_jax.distributed import gather_rows
 
         free = gather_rows(np.array([-1 if free is None else free], np.int64))[:, 0]
