@@ -33,7 +33,7 @@ run_bench() {  # tree label
 }
 if has fused; then
   stamp fused-selftest
-  timeout 200 python -m benchmarks.bench_fused --selftest --json > "$OUT/fused_selftest.json" 2> "$OUT/fused_selftest.log"
+  timeout "${SELFTEST_TIMEOUT:-200}" python -m benchmarks.bench_fused --selftest --json > "$OUT/fused_selftest.json" 2> "$OUT/fused_selftest.log"
   echo "rc=$?"; tail -n 15 "$OUT/fused_selftest.log"
   stamp fused-bench
   timeout "${FUSED_TIMEOUT:-360}" python -m benchmarks.bench_fused --json --periods 2 \
@@ -48,7 +48,7 @@ if has xla; then
 fi
 if has mjx; then
   stamp mjx
-  timeout 300 python -m benchmarks.bench_mjx --batches "${MJX_BATCHES:-1,4096,65536}" --threads 1,16 \
+  timeout "${MJX_TIMEOUT:-300}" python -m benchmarks.bench_mjx --batches "${MJX_BATCHES:-1,4096,65536}" --threads 1,16 \
     --out "$OUT/bench_mjx_gpu.json" > "$OUT/bench_mjx.log" 2>&1
   echo "rc=$?"; tail -n 25 "$OUT/bench_mjx.log"
 fi
