@@ -1,17 +1,25 @@
 """Gradient cost and memory of the tuning loss: the default circle, 10 periods × 10 000 steps.
 
-    python benchmarks/bench_grad.py [--batch 64] [--periods 10] [--repeats 3] [--no-remat]
-                                    [--out benchmarks/results/bench_grad.json]
+    python -m benchmarks.bench_grad [--batch 64] [--periods 10] [--repeats 5]
+        [--variants default,block+acceleration,block] [--periods-list 2,5,10,20]
+        [--no-remat] [--none-max-periods 5] [--out benchmarks/results/bench_grad.json]
 
-Runs the forward pass and the value-and-gradient of the simulated tuning loss (``tune.objective``:
+The loss is what ``tune`` differentiates (``tune.loss_of_gains`` on ``Problem.train_exp``):
 batch-mean last-period RMS error of the R-θ-Z robot on the spatial circle, boundary-layer
-surrogate at δ = 0.01, a Monte-Carlo batch of friction samples, free Λ, Γ, K, Q, K_L) each in a
-fresh child process, so that each one's peak resident memory (``ru_maxrss``, which includes the
-Python interpreter, JAX and the compiled programs) is its own. Also reports XLA's own estimate
-of the compiled gradient program's memory (argument + output + temporaries) and the compile and
-run times (medians of ``--repeats`` runs after compiling), and the gradient's cost as a multiple
-of the forward pass. ``remat`` (``jax.checkpoint`` of every block of learning steps) is on unless
-``--no-remat``. Results: printed, and written as JSON.
+surrogate at δ = 0.01 (the training law when the user's law is sgn), a Monte-Carlo batch of
+friction samples, free Λ, Γ, K, Q, K_L. Each variant is a value of ``Experiment.remat``:
+``default`` (``remat=True`` = ``sim.default_remat(plant)``, what ``tune`` uses), ``block+acceleration``,
+``block`` (what ``remat=True`` meant before), … and ``none`` (``remat=False``: every step's
+residuals stored; ``--no-remat`` adds it).
+
+Per variant, one fresh child process compiles the jitted forward of the loss and its jitted
+``jax.value_and_grad``, runs them alternately ``--repeats`` times (so both see the same machine
+load) and reports the best and the median of each, the gradient's cost as a multiple of the
+forward (best over best), XLA's estimate of the gradient program's temporary memory
+(``compiled.memory_analysis()``) and the process's peak resident memory (``ru_maxrss``: it
+includes the interpreter, JAX and both compiled programs; a forward-only child gives the
+baseline). ``--periods-list`` adds a table of memory against the number of periods (one
+gradient run per point). Results: printed, and written as JSON.
 """
 
 from __future__ import annotations
@@ -27,19 +35,25 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_VARIANTS = ("default", "block+acceleration", "block")
 
 
-def _child(mode: str, batch: int, periods: int, repeats: int, remat: bool) -> dict:
-    import dataclasses
+def _remat(variant: str):
+    return {"none": False, "default": True}.get(variant, variant)
 
-    import jax
-    import numpy as np
 
+def _label(res: dict) -> str:
+    v = res["variant"]
+    levels = "+".join(res["remat_levels"])
+    return {"default": f"True = {levels}", "none": "False"}.get(v, v)
+
+
+def _problem(batch: int, periods: int):
     from smrlc_jax import config, tune
     from smrlc_jax.disturbance import spec_from_dict
 
     cfg = config.load(None, experiment={"periods": periods})
-    exp = dataclasses.replace(cfg.experiment, remat=remat)
+    exp = cfg.experiment
     spec = spec_from_dict(
         {"plant": {"b": {"dist": "lognormal", "median": 1.0, "sigma": 0.1}}},
         plant=exp.plant,
@@ -49,96 +63,227 @@ def _child(mode: str, batch: int, periods: int, repeats: int, remat: bool) -> di
         exp, cfg.plant_params, cfg.nominal_params, spec, n_samples=batch, seed=0
     )
     param = tune.make_parametrization(cfg.gains, ["Lambda", "Gamma", "K", "Q", "K_L"])
-    problem = tune.Problem(
+    return tune.Problem(
         exp, cfg.gains, param, tune.Loss("simulated"), tune.Surrogate(), batch_, bexp
     )
-    theta = problem.theta0()
-    delta = 0.01
+
+
+def _loss(problem, variant: str, delta: float = 0.01):
+    import dataclasses
+
+    from smrlc_jax import tune
+
+    run = dataclasses.replace(problem.train_exp, remat=_remat(variant))
 
     def loss(th):
         gains = problem.param.to_gains(th, problem.gains)
         sim = gains._replace(delta=gains.delta * 0 + delta)
-        # Problem.train_exp always checkpoints; --no-remat runs the same loss with it off.
-        run = problem.train_exp if remat else dataclasses.replace(problem.train_exp, remat=False)
         value, _, _ = tune.loss_of_gains(
-            problem.loss, run, gains, problem.batch, reaching=exp.reaching, sim_gains=sim
+            problem.loss,
+            run,
+            gains,
+            problem.batch,
+            reaching=problem.experiment.reaching,
+            sim_gains=sim,
         )
         return value
 
-    fn = jax.jit(loss if mode == "forward" else jax.value_and_grad(loss))
-    t0 = time.perf_counter()
-    compiled = fn.lower(theta).compile()
-    compile_s = time.perf_counter() - t0
+    return loss, run
+
+
+def _xla_temp(compiled) -> int | None:
     mem = compiled.memory_analysis()
-    xla_bytes = None
-    if mem is not None:
-        parts = ("argument_size_in_bytes", "output_size_in_bytes", "temp_size_in_bytes")
-        xla_bytes = int(sum(getattr(mem, p, 0) or 0 for p in parts))
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(compiled(theta))
-        times.append(time.perf_counter() - t)
-    out = jax.device_get(compiled(theta))
-    value = out if mode == "forward" else out[0]
-    return {
+    return None if mem is None else int(getattr(mem, "temp_size_in_bytes", 0) or 0)
+
+
+def _rss() -> int:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def _child(mode: str, variant: str, batch: int, periods: int, repeats: int) -> dict:
+    import jax
+    import numpy as np
+
+    problem = _problem(batch, periods)
+    theta = problem.theta0()
+    loss, run = _loss(problem, variant)
+    out = {
         "mode": mode,
+        "variant": variant,
+        "remat": _remat(variant),
+        "remat_levels": [x for x in ("period", "block", "acceleration") if x in run.remat_levels],
         "batch": batch,
         "periods": periods,
-        "steps_per_period": exp.steps_per_period,
-        "remat": remat,
-        "dtype": exp.dtype,
-        "compile_s": compile_s,
-        "run_s_median": float(np.median(times)),
-        "run_s_all": times,
-        "loss": float(value),
-        "xla_bytes": xla_bytes,
-        "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
-        "rollout_steps_per_s": batch * periods * exp.steps_per_period / float(np.median(times)),
+        "steps_per_period": run.steps_per_period,
+        "dtype": run.dtype,
+        "reaching": run.reaching,
+        "loop": "rolled" if run.rolled else "unrolled",
     }
+    t0 = time.perf_counter()
+    fwd = jax.jit(loss).lower(theta).compile()
+    out["forward_compile_s"] = time.perf_counter() - t0
+    if mode == "forward":
+        times = []
+        jax.block_until_ready(fwd(theta))
+        for _ in range(repeats):
+            t = time.perf_counter()
+            jax.block_until_ready(fwd(theta))
+            times.append(time.perf_counter() - t)
+        out.update(forward_s=times, loss=float(fwd(theta)), peak_rss_bytes=_rss())
+        return out
+    t0 = time.perf_counter()
+    grad = jax.jit(jax.value_and_grad(loss)).lower(theta).compile()
+    out["grad_compile_s"] = time.perf_counter() - t0
+    out["grad_xla_temp_bytes"] = _xla_temp(grad)
+    out["peak_rss_after_compile_bytes"] = _rss()
+    value, g = grad(theta)  # warm-up (and the values)
+    out["loss"] = float(value)
+    out["grad_K"] = np.asarray(g["K"]).tolist()
+    f_times, g_times = [], []
+    for _ in range(repeats if mode == "grad" else 1):
+        if mode == "grad":
+            t = time.perf_counter()
+            jax.block_until_ready(fwd(theta))
+            f_times.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        jax.block_until_ready(grad(theta))
+        g_times.append(time.perf_counter() - t)
+    out.update(forward_s=f_times, grad_s=g_times, peak_rss_bytes=_rss())
+    return out
+
+
+def _spawn(mode, variant, batch, periods, repeats) -> dict:
+    cmd = [sys.executable, "-m", "benchmarks.bench_grad", "--child", mode, "--variant", variant]
+    cmd += ["--batch", str(batch), "--periods", str(periods), "--repeats", str(repeats)]
+    t = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=os.environ)
+    if proc.returncode != 0:
+        sys.stderr.write(proc.stderr)
+        raise SystemExit(f"child {mode} {variant} P={periods} failed ({proc.returncode})")
+    res = json.loads(proc.stdout.strip().splitlines()[-1])
+    res["process_wall_s"] = time.perf_counter() - t
+    return res
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _mib(x) -> str:
+    return "—" if x is None else f"{x / 2**20:.0f}"
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--periods", type=int, default=10)
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--no-remat", action="store_true")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument(
+        "--variants",
+        default=",".join(DEFAULT_VARIANTS),
+        help="comma-separated Experiment.remat values (default = True, none = False)",
+    )
+    ap.add_argument("--no-remat", action="store_true", help="also run remat = False ('none')")
+    ap.add_argument(
+        "--periods-list",
+        default="",
+        help="comma-separated period counts for the memory-against-steps table",
+    )
+    ap.add_argument(
+        "--none-max-periods",
+        type=int,
+        default=5,
+        help="in the memory table, run 'none' (about 0.4 GB per period at batch 64) up to here",
+    )
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_grad.json"))
-    ap.add_argument("--child", choices=["forward", "grad"], help=argparse.SUPPRESS)
+    ap.add_argument("--child", choices=["forward", "grad", "memory"], help=argparse.SUPPRESS)
+    ap.add_argument("--variant", default="default", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    remat = not args.no_remat
     if args.child:
-        print(json.dumps(_child(args.child, args.batch, args.periods, args.repeats, remat)))
+        res = _child(args.child, args.variant, args.batch, args.periods, args.repeats)
+        print(json.dumps(res))
         return 0
-    runs = {}
-    for mode in ("forward", "grad"):
-        cmd = [sys.executable, __file__, "--child", mode, "--batch", str(args.batch)]
-        cmd += ["--periods", str(args.periods), "--repeats", str(args.repeats)]
-        cmd += ["--no-remat"] if not remat else []
-        t = time.perf_counter()
-        proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=os.environ)
-        if proc.returncode != 0:
-            print(proc.stderr, file=sys.stderr)
-            return proc.returncode
-        runs[mode] = json.loads(proc.stdout.strip().splitlines()[-1])
-        runs[mode]["process_wall_s"] = time.perf_counter() - t
-        r = runs[mode]
-        print(
-            f"{mode:8s} batch {r['batch']} × {r['periods']} periods × {r['steps_per_period']} "
-            f"steps, remat {r['remat']}: compile {r['compile_s']:.1f} s, "
-            f"run {r['run_s_median']:.2f} s "
-            f"(median of {len(r['run_s_all'])}), peak RSS {r['peak_rss_bytes'] / 2**20:.0f} MiB, "
-            f"XLA estimate {(r['xla_bytes'] or 0) / 2**20:.0f} MiB"
-        )
-    multiple = runs["grad"]["run_s_median"] / runs["forward"]["run_s_median"]
+    variants = [v for v in args.variants.split(",") if v]
+    if args.no_remat and "none" not in variants:
+        variants.append("none")
+
     import jax
 
+    load0 = os.getloadavg()[0]
+    base = _spawn("forward", "default", args.batch, args.periods, args.repeats)
+    S = base["steps_per_period"]
+    print(
+        f"value_and_grad of the tuning loss: batch {args.batch}, {args.periods} periods × {S} "
+        f"steps, {base['dtype']}, reaching {base['reaching']}, loop {base['loop']}; "
+        f"jax {jax.__version__}, {jax.devices()[0].platform} ({_cpu_model()}, "
+        f"{os.cpu_count()} cores), load average {load0:.1f}\n"
+        f"forward alone: best {min(base['forward_s']):.3f} s, peak RSS "
+        f"{_mib(base['peak_rss_bytes'])} MiB",
+        flush=True,
+    )
+    rows = []
+    print(
+        f"{'remat':36s} {'forward s':>9s} {'grad s':>8s} {'grad/fwd':>8s} {'(median)':>8s} "
+        f"{'XLA temp MiB':>12s} {'RSS compiled':>12s} {'peak RSS MiB':>12s} {'compile s':>9s}"
+    )
+    for v in variants:
+        r = _spawn("grad", v, args.batch, args.periods, args.repeats)
+        f, g = min(r["forward_s"]), min(r["grad_s"])
+        med = (
+            sorted(r["grad_s"])[len(r["grad_s"]) // 2]
+            / sorted(r["forward_s"])[len(r["forward_s"]) // 2]
+        )
+        r["grad_over_forward"] = g / f
+        r["grad_over_forward_median"] = med
+        rows.append(r)
+        print(
+            f"{_label(r):36s} {f:9.3f} {g:8.3f} {g / f:8.1f} {med:8.1f} "
+            f"{_mib(r['grad_xla_temp_bytes']):>12s} {_mib(r['peak_rss_after_compile_bytes']):>12s} "
+            f"{_mib(r['peak_rss_bytes']):>12s} {r['grad_compile_s']:9.1f}",
+            flush=True,
+        )
+    memory = []
+    plist = [int(p) for p in args.periods_list.split(",") if p]
+    if plist:
+        print(f"\nmemory against the number of steps (batch {args.batch}, {S} steps per period)")
+        print(
+            f"{'periods':>7s} {'steps':>8s} {'remat':36s} {'XLA temp MiB':>12s} "
+            f"{'RSS compiled':>12s} {'peak RSS MiB':>12s} {'grad s (1 run)':>14s}"
+        )
+        for P in plist:
+            fwd = _spawn("forward", "default", args.batch, P, 1)
+            memory.append(fwd)
+            print(
+                f"{P:7d} {P * S:8d} {'(forward only)':36s} {'—':>12s} {'—':>12s} "
+                f"{_mib(fwd['peak_rss_bytes']):>12s} {min(fwd['forward_s']):14.2f}",
+                flush=True,
+            )
+            for v in variants:
+                if v == "none" and P > args.none_max_periods:
+                    print(f"{P:7d} {P * S:8d} {v:36s} skipped (> --none-max-periods)")
+                    continue
+                r = _spawn("memory", v, args.batch, P, 1)
+                memory.append(r)
+                print(
+                    f"{P:7d} {P * S:8d} {_label(r):36s} {_mib(r['grad_xla_temp_bytes']):>12s} "
+                    f"{_mib(r['peak_rss_after_compile_bytes']):>12s} "
+                    f"{_mib(r['peak_rss_bytes']):>12s} {r['grad_s'][0]:14.2f}",
+                    flush=True,
+                )
     result = {
-        "benchmark": "value-and-gradient of the tuning loss (tune.objective), default circle",
-        "runs": runs,
-        "gradient_cost_multiple": multiple,
+        "benchmark": "value-and-gradient of the tuning loss (tune.loss_of_gains), default circle",
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "forward_only": base,
+        "variants": rows,
+        "memory_vs_periods": memory,
         "host": platform.node(),
+        "cpu": _cpu_model(),
         "cpu_count": os.cpu_count(),
         "load_average_at_end": os.getloadavg(),
         "jax": jax.__version__,
@@ -147,7 +292,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"gradient = {multiple:.1f} × forward; wrote {out}")
+    print(f"wrote {out}")
     return 0
 
 

@@ -9,13 +9,13 @@ steps between two learning instants unrolled. The algorithm, step by step, is
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import os as _os
 
 from smrlc_jax import trajectory as traj
 from smrlc_jax.control import feedback
@@ -35,6 +35,15 @@ from smrlc_jax.plants.integrate import INTEGRATORS
 from smrlc_jax.plants.integrate import step as plant_step
 
 DTYPES = ("float32", "float64")
+REMAT_LEVELS = ("period", "block", "acceleration")
+
+
+def default_remat(plant: Plant) -> str:
+    """What ``remat=True`` checkpoints: every period and every block (memory nearly flat in the
+    number of periods) and, for a plant with a diagonal mass matrix, its acceleration (cheap to
+    recompute; with a Cholesky solve, storing it is faster). benchmarks/bench_grad.py."""
+    cheap = plant.mass_diagonal is not None and plant.acceleration_fn is None
+    return "period+block+acceleration" if cheap else "period+block"
 
 
 @dataclass(frozen=True)
@@ -47,8 +56,18 @@ class Experiment:
     banded: use the banded coefficient window when the law allows it (else dense, the
     reference); torque_limit: per-joint actuator limit |u| ≤ u_max (N·m or N), applied to the
     command (the integral ξ keeps integrating while saturated: no anti-windup, as in the paper);
-    trace: also return full-rate traces; remat: checkpoint each block (less memory
-    for gradients); divergence_threshold: |e| (rad or m) beyond which a run counts as diverged.
+    trace: also return full-rate traces; divergence_threshold: |e| (rad or m) beyond which a run
+    counts as diverged.
+    remat: what reverse-mode differentiation recomputes rather than stores (``jax.checkpoint``;
+    the forward results are the same bit for bit). False: nothing (every step's residuals are
+    stored, ~0.4 GB per period at batch 64); True: ``default_remat(plant)``, what ``tune`` uses;
+    or levels joined by '+' from ``REMAT_LEVELS``: ``block`` (each block of R learning steps:
+    one stored state per block, memory linear in the number of periods), ``period`` (each
+    period too: one stored state per period and, while a period is differentiated, one per
+    block of it: memory nearly flat in the number of periods, for one more forward pass),
+    ``acceleration`` (the plant's q̈ in each substep, analytic plants only: recomputed from
+    (q, q̇) instead of storing its intermediates; faster on CPU for a diagonal mass matrix,
+    slower with a Cholesky solve). benchmarks/bench_grad.py measures them.
     """
 
     plant: Plant
@@ -66,7 +85,7 @@ class Experiment:
     dtype: str = "float32"
     banded: bool = True
     trace: bool = False
-    remat: bool = False
+    remat: bool | str = False
     divergence_threshold: float = 10.0
     unroll: int = 1
     loop: str = "auto"
@@ -79,6 +98,15 @@ class Experiment:
         if self.loop == "auto":
             return jax.default_backend() == "cpu"
         return self.loop == "rolled"
+
+    @property
+    def remat_levels(self) -> frozenset:
+        """The checkpointed levels (a subset of ``REMAT_LEVELS``) that ``remat`` names."""
+        if self.remat is True:
+            return frozenset(default_remat(self.plant).split("+"))
+        if not self.remat:
+            return frozenset()
+        return frozenset(str(self.remat).split("+"))
 
     @property
     def T(self) -> float:
@@ -120,6 +148,15 @@ class Experiment:
             (
                 self.loop in ("auto", "rolled", "unrolled"),
                 f"loop = {self.loop!r}; allowed: ['auto', 'rolled', 'unrolled']",
+            ),
+            (
+                isinstance(self.remat, bool | None)
+                or (
+                    isinstance(self.remat, str)
+                    and all(x in REMAT_LEVELS for x in self.remat.split("+"))
+                ),
+                f"remat = {self.remat!r}; allowed: False, True (= "
+                f"{default_remat(self.plant)!r}) or levels joined by '+' from {list(REMAT_LEVELS)}",
             ),
             (self.learning.N >= 2, f"N = {self.learning.N} must be ≥ 2"),
             (
@@ -262,6 +299,20 @@ def simulate(
     decay = float(np.exp(-law.leakage * a * dt))  # σ-modification over one learning interval
     lp_alpha = float(1.0 - np.exp(-2 * np.pi * law.lowpass_hz * a * dt))
     u_max = None if exp.torque_limit is None else jnp.asarray(exp.torque_limit, dtype)
+    remat = exp.remat_levels
+    # The plant as the integrator sees it. Checkpointing q̈ (an analytic plant's; MJX plants are
+    # left as they are) makes the backward of each substep recompute it from (q, q̇) instead of
+    # storing its intermediates, whose stores and loads dominate the reverse pass on CPU: 12 %
+    # less gradient time for the R-θ-Z robot, 13 % more for planar2, whose Cholesky solve costs
+    # more to recompute (benchmarks/bench_grad.py). The forward computation is unchanged.
+    step_plant = plant
+    if "acceleration" in remat and plant.acceleration_fn is None:
+        step_plant = dataclasses.replace(
+            plant,
+            acceleration_fn=jax.checkpoint(
+                plant.acceleration, policy=jax.checkpoint_policies.nothing_saveable
+            ),
+        )
 
     def measure(q, noise):
         qm = q
@@ -328,7 +379,7 @@ def simulate(
             max_ee=jnp.maximum(acc.max_ee, ee),
         )
         q_new, qd_new = plant_step(
-            plant, params, c.q, c.qd, u - d_ext, dt, exp.substeps, exp.integrator, rolled
+            step_plant, params, c.q, c.qd, u - d_ext, dt, exp.substeps, exp.integrator, rolled
         )
         c = _Carry(q_new, qd_new, e, xi, u_cmd, S_acc, w_hat)
         rec = (qm, e, s, u, w_hat) if exp.trace else None
@@ -375,9 +426,8 @@ def simulate(
             x_r, r, mn_r, tn_r = xr
             return learning_step(st, (x_r, r, (mn_r, tn_r)), t_off, kb)
 
-        body_fn = _ck(body, "step")
         (c, acc, window), out = jax.lax.scan(
-            body_fn, (c, acc, window), (x_b, jnp.arange(R), mn, tn), unroll=exp.unroll
+            body, (c, acc, window), (x_b, jnp.arange(R), mn, tn), unroll=exp.unroll
         )
         C_rot = C_rot.at[:B].set(window)
         if law.leakage > 0 and C_rot.shape[0] > B:  # the rest decays as the window did
@@ -386,22 +436,7 @@ def simulate(
             C_rot = jnp.roll(C_rot, -lay.shift, axis=0)
         return (c, acc, C_rot, t_off, kp), out
 
-    _levels = set((_os.environ.get("SMRLC_REMAT") or ("block" if exp.remat else "")).split("+")) - {""}
-    _pol = _os.environ.get("SMRLC_POLICY", "")
-
-    def _ck(f, level):
-        if level not in _levels:
-            return f
-        pol = None
-        if _pol == "nothing":
-            pol = jax.checkpoint_policies.nothing_saveable
-        elif _pol == "dots":
-            pol = jax.checkpoint_policies.dots_saveable
-        elif _pol == "everything":
-            pol = jax.checkpoint_policies.everything_saveable
-        return jax.checkpoint(f, policy=pol)
-
-    block_fn = _ck(block, "block")
+    block_fn = jax.checkpoint(block) if "block" in remat else block
 
     def period(state, p):
         c, C_rot = state
@@ -432,7 +467,8 @@ def simulate(
     c0 = _Carry(q=q0, qd=qd0, e_prev=e0, xi=zeros, u_prev=zeros, S_acc=zeros, w_hat=zeros)
     C0 = jnp.zeros((M, n), dtype) if init_coeffs is None else jnp.asarray(init_coeffs, dtype)
     C_rot0 = jnp.roll(C0, lay.h, axis=0) if lay.h else C0
-    (c_end, C_rot), (met, out) = jax.lax.scan(_ck(period, "period"), (c0, C_rot0), jnp.arange(P))
+    period_fn = jax.checkpoint(period) if "period" in remat else period
+    (c_end, C_rot), (met, out) = jax.lax.scan(period_fn, (c0, C_rot0), jnp.arange(P))
     coeffs = jnp.roll(C_rot, -lay.h, axis=0) if lay.h else C_rot
     finite = (
         jnp.all(jnp.isfinite(met.max_abs_error))

@@ -1,0 +1,86 @@
+"""Checkpointing (``Experiment.remat``) changes how the gradient is computed, never what: the
+forward results are bit-identical, the gradients equal those without checkpointing to float32
+roundoff and central finite differences in float64. The cost itself is benchmarks/bench_grad.py."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from smrlc_jax.plants.planar2 import PLANAR2
+from smrlc_jax.sim import default_remat, simulate, simulate_jit
+from tests.conftest import small_config
+
+NESTED = "period+block+acceleration"
+
+
+def _exp(remat, **sections):
+    cfg = small_config(controller={"reaching": "boundary"}, **sections)
+    return cfg, dataclasses.replace(cfg.experiment, remat=remat)
+
+
+def _loss(cfg, exp):
+    """Last-period RMS error (all joints) as a function of the gain scales (K, K_L, Q)."""
+
+    def loss(x):
+        g = cfg.gains._replace(K=cfg.gains.K * x[0], K_L=cfg.gains.K_L * x[1], Q=cfg.gains.Q * x[2])
+        res = simulate(exp, g, cfg.plant_params, cfg.nominal_params)
+        return jnp.sum(res.metrics.rms_error[-1])
+
+    return loss
+
+
+def test_remat_levels_and_validation():
+    cfg = small_config()
+    e = cfg.experiment
+    assert dataclasses.replace(e, remat=False).remat_levels == frozenset()
+    assert dataclasses.replace(e, remat=True).remat_levels == {"period", "block", "acceleration"}
+    assert default_remat(e.plant) == "period+block+acceleration"  # R-θ-Z: diagonal mass matrix
+    assert default_remat(PLANAR2) == "period+block"  # Cholesky solve: storing q̈ is cheaper
+    assert dataclasses.replace(e, remat="block").remat_levels == {"block"}
+    assert dataclasses.replace(e, remat=NESTED).remat_levels == {"period", "block", "acceleration"}
+    with pytest.raises(ValueError, match="remat = 'blocks'"):
+        dataclasses.replace(e, remat="blocks").validate()
+
+
+@pytest.mark.parametrize("remat", [True, NESTED])
+def test_forward_bit_identical_with_checkpointing(remat):
+    cfg, exp = _exp(remat)
+    args = (cfg.gains, cfg.plant_params, cfg.nominal_params)
+    ref = simulate_jit(dataclasses.replace(exp, remat=False), *args)
+    out = simulate_jit(exp, *args)
+    for a, b in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(out), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_gradient_equal_with_and_without_checkpointing_float32():
+    cfg, exp = _exp(False)
+    x = jnp.asarray([1.1, 0.9, 1.2], jnp.float32)
+    grads = {
+        r: np.asarray(jax.jit(jax.grad(_loss(cfg, dataclasses.replace(exp, remat=r))))(x))
+        for r in (False, "block", True, NESTED)
+    }
+    assert np.all(np.abs(grads[False]) > 0)
+    for r in ("block", True, NESTED):
+        np.testing.assert_allclose(grads[r], grads[False], rtol=2e-4, atol=1e-7, err_msg=str(r))
+
+
+@pytest.mark.parametrize("remat", [True, NESTED])
+def test_gradient_with_checkpointing_matches_central_differences_float64(remat):
+    with jax.enable_x64(True):
+        cfg, exp = _exp(remat, experiment={"periods": 2})
+        exp = dataclasses.replace(exp, dtype="float64")
+        f = _loss(cfg, exp)
+        x = jnp.asarray([1.1, 0.9, 1.2])
+        g = np.asarray(jax.jit(jax.grad(f))(x))
+        fj = jax.jit(f)
+        h = 1e-5
+        fd = np.array(
+            [(fj(x.at[i].add(h)) - fj(x.at[i].add(-h))) / (2 * h) for i in range(x.shape[0])]
+        )
+    assert np.all(np.abs(g) > 0)
+    np.testing.assert_allclose(g, fd, rtol=1e-5)
