@@ -166,13 +166,9 @@ def _spawn(mode, variant, batch, periods, repeats) -> dict:
 
 
 def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+    from smrlc_jax.results import cpu_model
+
+    return cpu_model()
 
 
 def _mib(x) -> str:

@@ -75,13 +75,9 @@ def _log(msg):
 
 
 def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+    from smrlc_jax.results import cpu_model
+
+    return cpu_model()
 
 
 def _loadavg() -> list[float]:

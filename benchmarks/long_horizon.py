@@ -37,7 +37,6 @@ import dataclasses
 import functools
 import json
 import os
-import platform
 import sys
 import time
 
@@ -239,15 +238,10 @@ def long_horizon(
 
 
 def environment(dtype: str) -> dict:
-    from smrlc_jax.results import git_commit
+    from smrlc_jax.results import cpu_model, git_commit
 
     dev = jax.devices()[0]
-    cpu = platform.processor()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
+    cpu = cpu_model()
     return {
         "date": time.strftime("%Y-%m-%d"),
         "jax": jax.__version__,
