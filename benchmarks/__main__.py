@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks import numpy_reference as npref
+from benchmarks.timing import time_compiled
 from smrlc_jax import config
 from smrlc_jax.sim import simulate
 from smrlc_jax.trajectory import reference
@@ -52,17 +53,9 @@ def bench_jax(cfg, exp, batch, repeats=2):
         res = jax.vmap(lambda pi: simulate(exp, cfg.gains, pi, cfg.nominal_params))(p)
         return res.metrics.ee_max_error, res.diverged
 
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(run(params))
-    compile_s = time.perf_counter() - t0
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(run(params))
-        best = min(best, time.perf_counter() - t0)
     steps = batch * exp.periods * exp.steps_per_period
-    return {"rollout_steps_per_s": steps / best, "compile_s": max(compile_s - best, 0.0), "run_s": best,
-            "ee_last_mm": float(np.asarray(out[0])[0, -1] * 1e3)}
+    timing, out = time_compiled(run, params, steps, repeats)
+    return {**timing, "ee_last_mm": float(out[0][0, -1] * 1e3)}
 
 
 def _np_inputs(cfg, exp):

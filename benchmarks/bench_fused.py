@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks.timing import time_compiled
 from smrlc_jax import config
 from smrlc_jax.fused import default_interpret, simulate_fused
 from smrlc_jax.sim import simulate
@@ -83,21 +84,7 @@ def _fused_fn(cfg, exp, **kw):
     return jax.jit(run)
 
 
-def _time(fn, arg, steps, repeats):
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn(arg))
-    first = time.perf_counter() - t0
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(fn(arg))
-        best = min(best, time.perf_counter() - t0)
-    timing = {
-        "rollout_steps_per_s": steps / best,
-        "run_s": best,
-        "compile_s": max(first - best, 0.0),
-    }
-    return timing, jax.tree_util.tree_map(np.asarray, out)
+_time = time_compiled
 
 
 def _rel_diff(a, b):
