@@ -16,6 +16,10 @@ compile + run, the best of the next ``repeats`` calls as the run):
    ``mujoco.rollout`` (the C engine, threaded, float64). The smooth Coulomb term is off in all
    four (the C engine has none; b q̇ stays). Units: Δt-steps/s (each is 4 physics steps of h).
 
+The MJX variants (raw ``mjx.step`` too) are compiled with the options the project uses for MJX
+plants (``smrlc_jax.compile_options``: on the CPU, XLA's fusion emitters off); ``--plain-jit``
+compiles everything with XLA's defaults instead, for the comparison.
+
 Before timing, the open-loop end states of the JAX variants are checked against the C rollout.
 Prints a markdown table and writes JSON with the machine, versions and load average.
 """
@@ -44,6 +48,7 @@ import mujoco  # noqa: E402
 from mujoco import rollout  # noqa: E402
 
 from smrlc_jax import config  # noqa: E402
+from smrlc_jax.compile_options import plant_compiler_options  # noqa: E402
 from smrlc_jax.plants import RTZ  # noqa: E402
 from smrlc_jax.plants import mjx as pmjx  # noqa: E402
 from smrlc_jax.plants.integrate import step  # noqa: E402
@@ -59,6 +64,14 @@ DT = 1e-3
 
 def _log(msg):
     print(msg, file=sys.stderr, flush=True)
+
+
+PLAIN_JIT = False  # --plain-jit: XLA's defaults for every variant (the plants' options ignored)
+
+
+def _options(plant):
+    """The XLA options the project compiles ``plant``'s programs with (None with --plain-jit)."""
+    return None if PLAIN_JIT else plant_compiler_options(plant)
 
 
 def _timed(fn, args, repeats):
@@ -88,7 +101,6 @@ def closed_loop(kind, batch, periods, dtype, repeats):
         base = cfg.plant_params
     scales = jnp.linspace(0.5, 1.5, batch)
 
-    @jax.jit
     def run(scales):
         def one(s):
             p = base._replace(b=jnp.asarray(base.b) * s, Fc=jnp.asarray(base.Fc) * s)
@@ -96,6 +108,7 @@ def closed_loop(kind, batch, periods, dtype, repeats):
 
         return jax.vmap(one)(scales)
 
+    run = jax.jit(run, compiler_options=_options(exp.plant))
     compile_s, run_s, out = _timed(run, (scales,), repeats)
     steps = batch * periods * exp.steps_per_period
     return dict(
@@ -149,7 +162,6 @@ def open_loop_jax(kind, batch, steps, dtype, repeats):
     us = jnp.asarray(_controls(steps), dtype)
     q0 = jnp.asarray(_initial(batch), dtype)
 
-    @jax.jit
     def run(q0):
         def one(q):
             def body(c, u):
@@ -158,6 +170,8 @@ def open_loop_jax(kind, batch, steps, dtype, repeats):
             return jax.lax.scan(body, (q, jnp.zeros_like(q)), us)[0]
 
         return jax.vmap(one)(q0)
+
+    run = jax.jit(run, compiler_options=_options(plant))
 
     return _open_loop_row(run, q0, repeats, batch, steps, f"{kind} plant, ZOH {SUBSTEPS} substeps")
 
@@ -170,7 +184,6 @@ def open_loop_mjx_step(batch, steps, dtype, repeats):
     us = jnp.repeat(jnp.asarray(_controls(steps), dtype), SUBSTEPS, axis=0)
     q0 = jnp.asarray(_initial(batch), dtype)
 
-    @jax.jit
     def run(q0):
         def one(q):
             d = dx.replace(qpos=q)
@@ -182,6 +195,8 @@ def open_loop_mjx_step(batch, steps, dtype, repeats):
             return d.qpos, d.qvel
 
         return jax.vmap(one)(q0)
+
+    run = jax.jit(run, compiler_options=_options(pmjx.make_mjx_plant(MODEL)))
 
     return _open_loop_row(run, q0, repeats, batch, steps, f"raw mjx.step, h = Δt/{SUBSTEPS}")
 
@@ -229,8 +244,15 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     ap.add_argument("--skip-closed", action="store_true")
+    ap.add_argument(
+        "--plain-jit",
+        action="store_true",
+        help="compile every variant with XLA's defaults, ignoring the MJX plant's CPU options",
+    )
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_mjx.json"))
     args = ap.parse_args(argv)
+    global PLAIN_JIT
+    PLAIN_JIT = args.plain_jit
     if args.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
     batches = [int(b) for b in args.batches.split(",")]
@@ -244,6 +266,7 @@ def main(argv=None):
         backend=jax.default_backend(),
         devices=[str(d) for d in jax.devices()],
         dtype=args.dtype,
+        mjx_compiler_options=_options(pmjx.make_mjx_plant(MODEL)),
     )
     rows = []
 

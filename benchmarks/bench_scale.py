@@ -33,9 +33,12 @@ paper's to within two nodes: window B = 6 / 12 / 45 at T = 5 s against 6 / 12 / 
 
 XLA's CPU fusion emitters (the default in jax 0.10) make the 6-joint MJX plant step ~400× slower
 than with the older emitters (batch 256: 157 against 62 000 Δt-steps/s, plant alone) and its
-compile take minutes, growing with the batch; the 3-joint model suffers far less. By default this
-script therefore runs with ``--xla_cpu_use_fusion_emitters=false`` (``--cpu-fusion-emitters off``,
-recorded in the output); the flag affects only the CPU backend.
+compile take minutes, growing with the batch; the 3-joint model suffers far less. By default
+(``--cpu-fusion-emitters plant``) each program is compiled as the project compiles it: with its
+plant's own options (``smrlc_jax.compile_options``: fusion emitters off for MJX plants on the
+CPU, XLA's defaults for the analytic plants). ``off`` sets ``--xla_cpu_use_fusion_emitters=false``
+in XLA_FLAGS for every program, ``default`` compiles every program with XLA's defaults; the
+choice is recorded in the output and affects only the CPU backend.
 
 Writes JSON and a markdown table to ``--out`` (default benchmarks/results/, git-ignored) and the
 plot (three panels) to ``--png`` (default: benchmarks/scale.png for a full run, else into --out).
@@ -63,6 +66,7 @@ MODELS = ROOT / "data" / "models"
 RESULTS = ROOT / "benchmarks" / "results"
 PLOT = ROOT / "benchmarks" / "scale.png"
 NO_FUSION_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
+PLANT_OPTIONS = True  # compile each plant with its own options (--cpu-fusion-emitters plant)
 
 DT, A, SUBSTEPS = 1e-3, 5, 4
 N_VALUES = (25, 100, 400)
@@ -189,6 +193,7 @@ def prepare(cfg, exp, batch: int):
     import jax
     import jax.numpy as jnp
 
+    from smrlc_jax.compile_options import plant_compiler_options
     from smrlc_jax.sim import simulate
 
     dtype = jnp.dtype(exp.dtype)
@@ -208,7 +213,8 @@ def prepare(cfg, exp, batch: int):
     try:
         scales = jnp.linspace(0.5, 1.5, batch, dtype=dtype)
         t0 = time.perf_counter()
-        compiled = jax.jit(run).lower(scales).compile()
+        opts = plant_compiler_options(exp.plant) if PLANT_OPTIONS else None
+        compiled = jax.jit(run, compiler_options=opts).lower(scales).compile()
         row["compile_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         jax.block_until_ready(compiled(scales))
@@ -463,6 +469,8 @@ def plot(datasets: list[dict], png: Path) -> None:
         label = f"{m['device_label']} ({m['dtype']}, jax {m['jax']}, {m['date'][:10]})"
         if m.get("cpu_fusion_emitters") == "off" and m.get("backend") == "cpu":
             label += ", XLA CPU fusion emitters off"
+        elif m.get("cpu_fusion_emitters") == "plant" and m.get("backend") == "cpu":
+            label += ", MJX: XLA CPU fusion emitters off"
         labels.append(label)
         short = m["device_label"]
         if m.get("backend") == "cpu" and m.get("cpu_fusion_emitters") == "default":
@@ -638,9 +646,10 @@ def _parser():
     ap.add_argument("--sweeps", default="batch,N,joints", help="comma-separated subset")
     ap.add_argument(
         "--cpu-fusion-emitters",
-        default="off",
-        choices=["off", "default"],
-        help=f"'off' adds {NO_FUSION_EMITTERS} to XLA_FLAGS (CPU backend only)",
+        default="plant",
+        choices=["plant", "off", "default"],
+        help=f"'plant': each plant's own options; 'off' adds {NO_FUSION_EMITTERS} to XLA_FLAGS; "
+        "'default': XLA's defaults everywhere (CPU backend only)",
     )
     return ap
 
@@ -652,6 +661,8 @@ def main(argv=None) -> int:
         plot(merge([json.loads(Path(p).read_text()) for p in args.plot]), png)
         _log(f"wrote {png}")
         return 0
+    global PLANT_OPTIONS
+    PLANT_OPTIONS = args.cpu_fusion_emitters == "plant"
     if args.cpu_fusion_emitters == "off":
         if "jaxlib" in sys.modules:
             _log(

@@ -8,6 +8,7 @@
 #   mjx    the MJX plant against the analytic plant (needs mujoco + mujoco-mjx: carry the wheels
 #          in WHEELS=dir, installed into /tmp/site)
 #   scale  rollout-steps/s against batch, N and joints
+#   grad   the tuning loss's value-and-gradient against its forward (GRAD_BATCH, GRAD_VARIANTS)
 #   tests  tests/test_sim.py and tests/test_fused.py on the GPU (TESTS=... to choose)
 # Example: STEPS="fused mjx" WHEELS=results/whl312 bash benchmarks/gpu_run.sh
 set -u
@@ -56,6 +57,12 @@ if has scale; then
   stamp scale
   timeout 300 python -m benchmarks.bench_scale --json --out "$OUT/scale" > "$OUT/scale_gpu.json" 2> "$OUT/scale.log"
   echo "rc=$?"; tail -n 25 "$OUT/scale.log"
+fi
+if has grad; then
+  stamp grad
+  timeout "${GRAD_TIMEOUT:-240}" python -m benchmarks.bench_grad --batch "${GRAD_BATCH:-4096}" --periods 10 \
+    --repeats 3 --variants "${GRAD_VARIANTS:-default}" --out "$OUT/bench_grad_gpu.json" > "$OUT/bench_grad.log" 2>&1
+  echo "rc=$?"; tail -n 12 "$OUT/bench_grad.log"
 fi
 if has tests; then
   stamp tests

@@ -147,9 +147,13 @@ def _batched(exp):
     """``simulate`` for one Experiment, vmapped over (true, nominal) params; compiled once."""
     import jax
 
+    from smrlc_jax.compile_options import plant_compiler_options
     from smrlc_jax.sim import simulate
 
-    return jax.jit(jax.vmap(functools.partial(simulate, exp), in_axes=(None, 0, 0, None, None)))
+    return jax.jit(
+        jax.vmap(functools.partial(simulate, exp), in_axes=(None, 0, 0, None, None)),
+        compiler_options=plant_compiler_options(exp.plant),
+    )
 
 
 def _simulate_batch(cfg, param_sets: list[tuple]):

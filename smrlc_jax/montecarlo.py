@@ -34,6 +34,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from smrlc_jax.compile_options import ExperimentJit
 from smrlc_jax.disturbance import (
     Amplitudes,
     MonteCarloSpec,
@@ -119,7 +120,7 @@ def _program(exp, mesh, group, spec, gains, amplitudes, plant_params, nominal_pa
     )(spec, gains, amplitudes, plant_params, nominal_params, key, indices)
 
 
-_program_jit = jax.jit(_program, static_argnums=(0, 1, 2))
+_program_jit = ExperimentJit(_program, static_argnums=(0, 1, 2))
 _COMPILED: dict = {}
 
 

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from smrlc_jax import trajectory as traj
+from smrlc_jax.compile_options import ExperimentJit
 from smrlc_jax.control import feedback
 from smrlc_jax.control.learning import (
     Layout,
@@ -480,5 +481,5 @@ def simulate(
     return SimResult(metrics=met, diverged=diverged, coeffs=coeffs, trace=trace)
 
 
-simulate_jit = jax.jit(simulate, static_argnums=0)
+simulate_jit = ExperimentJit(simulate, static_argnums=0)
 """``simulate`` compiled once per ``Experiment`` (gains, parameters and disturbances are traced)."""

@@ -44,6 +44,7 @@ import numpy as np
 import optax
 
 from smrlc_jax import theorem
+from smrlc_jax.compile_options import ExperimentJit
 from smrlc_jax.disturbance import (
     Disturbance,
     MonteCarloSpec,
@@ -281,7 +282,7 @@ class Observation(NamedTuple):
     rms_torque_step: jnp.ndarray | None  # (B, P, n) RMS of u_k − u_{k−1} (chattering)
 
 
-@functools.partial(jax.jit, static_argnames=("exp", "torque_stats"))
+@functools.partial(ExperimentJit, static_argnames=("exp", "torque_stats"))
 def observe(exp: Experiment, gains: Gains, batch: SampleBatch, torque_stats: bool = False):
     """``simulate`` vmapped over the samples of ``batch``; one compilation per (exp, flag).
 

@@ -127,6 +127,31 @@ def test_mjx_rtz_circle_matches_analytic_closed_loop_float64():
         _close(getattr(rm.metrics, k), getattr(ra.metrics, k), CLOSED_LOOP_RTOL_F64, 1e-12, k)
 
 
+def test_mjx_programs_compile_without_cpu_fusion_emitters_and_agree():
+    """MJX plants name their CPU compiler options (fusion emitters off); simulate_jit uses them
+    on the CPU, analytic plants keep the plain jit; with and without the options, and inside a
+    user's own jax.jit (where JAX allows no options), the float64 results agree."""
+    from smrlc_jax.compile_options import plant_compiler_options
+
+    mj = _load("rtz_circle_mjx", small=True, experiment={"dtype": "float64", "periods": 1})
+    ana = small_config()
+    assert plant_compiler_options(ana.experiment.plant) is None
+    assert simulate_jit.jit_for(ana.experiment) is simulate_jit._plain
+    assert plant_compiler_options(mj.experiment.plant, "gpu") is None
+    assert plant_compiler_options(mj.experiment.plant, "cpu") == {
+        "xla_cpu_use_fusion_emitters": False
+    }
+    assert simulate_jit.jit_for(mj.experiment) is not simulate_jit._plain
+    with jax.enable_x64(True):
+        args = (mj.experiment, mj.gains, mj.plant_params)
+        with_opts = simulate_jit(*args).metrics
+        plain = jax.jit(simulate, static_argnums=0)(*args).metrics
+        nested = jax.jit(lambda g: simulate_jit(mj.experiment, g, mj.plant_params))(mj.gains)
+    for k in ("max_abs_error", "rms_error", "rms_s", "max_abs_torque"):
+        _close(getattr(with_opts, k), getattr(plain, k), 1e-12, 1e-15, k)
+        _close(getattr(nested.metrics, k), getattr(plain, k), 1e-12, 1e-15, k)
+
+
 # --- against MuJoCo's C engine ---------------------------------------------------------------
 
 

@@ -33,6 +33,8 @@ class Plant:
     mass_matrix(p, q) -> (n, n); coriolis(p, q, q̇) -> (n, n) in the Christoffel form (Eq. 16);
     gravity(p, q) -> (n,); friction(p, q̇) -> (n,); forward_kinematics(q) -> (m,) Cartesian
     end-effector position in m (or None); inverse_kinematics(x) -> (n,) (or None).
+    cpu_compiler_options: XLA options, as (name, value) pairs, for compiling this plant's
+    programs on the CPU (``smrlc_jax.compile_options``; the MJX plants name some).
     """
 
     name: str
@@ -48,6 +50,7 @@ class Plant:
     bias_fn: Callable | None = None
     acceleration_fn: Callable | None = None
     mass_diagonal: Callable | None = None
+    cpu_compiler_options: tuple[tuple[str, object], ...] = ()
 
     @property
     def n_dof(self) -> int:

@@ -74,6 +74,9 @@ KINEMATICS = {"rtz": rtz.RTZ, "planar2": planar2.PLANAR2}
 CONFIG_KEYS = ("model", "kinematics", "allow_constraints")
 """Keys of a config's [experiment] table that ``plant_from_config`` reads (with plant = 'mjx')."""
 
+# XLA's CPU fusion emitters (jaxlib 0.10's default) make MJX programs ~400× slower to run and
+# ~80× slower to compile for the 6-joint arm (benchmarks/RESULTS.md): off for MJX plants.
+CPU_COMPILER_OPTIONS = (("xla_cpu_use_fusion_emitters", False),)
 COULOMB_NUMERIC = "smrlc_coulomb"
 VS_NUMERIC = "smrlc_v_s"
 KINEMATICS_TEXT = "smrlc_kinematics"
@@ -515,6 +518,7 @@ def _plant(m: mujoco.MjModel, info: MJXModel, name: str) -> Plant:
         inverse_kinematics=ik,
         bias_fn=bias,
         acceleration_fn=acceleration,
+        cpu_compiler_options=CPU_COMPILER_OPTIONS,
     )
 
 
