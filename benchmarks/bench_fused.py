@@ -113,6 +113,24 @@ def compare(out, ref, rtol):
     return d
 
 
+SPREAD_FACTOR = 1.5  # a float32 run may sit this much farther from float64 than XLA's float32
+
+
+def compare_spread(out, xla32, ref64):
+    """The kernel's float32 run against the float64 XLA run, judged by how far XLA's own float32
+    run is from it: per metric, max relative distance ≤ SPREAD_FACTOR × XLA's (+ 1e-6), and the
+    same for the 99th percentile over rollouts. Sgn chattering makes both float32 runs drift
+    from float64 by up to ~20 % on single rollouts at 65 536 of them (H100, 2026-12-14), so a
+    direct float32-to-float32 tolerance says little; this criterion still fails for a kernel
+    that is wrong by more than float32 rounding explains."""
+    d, d_x = compare(out, ref64, F32_RTOL), compare(xla32, ref64, F32_RTOL)
+    ok = d["diverged_mismatch"] <= d_x["diverged_mismatch"]
+    for n in COMPARED:
+        for k in (n, f"{n}_p99"):
+            ok = ok and d[k] <= SPREAD_FACTOR * d_x[k] + 1e-6
+    return {"vs_float64": d, "xla_float32_vs_float64": d_x, "agree": bool(ok)}
+
+
 def selftest(block_size=32):
     """Fused kernel vs XLA on the default backend: the small experiment of the tests in float32
     and float64, and the paper's experiment for one period in float32. Returns (ok, report)."""
@@ -151,6 +169,42 @@ def selftest(block_size=32):
     return ok, report
 
 
+def float64_check(batch, periods, block_size, loop):
+    """Where float32 runs disagree, which is off? The paper's experiment at ``batch``: XLA and
+    the kernel in float64 and float32, each float32 run compared with the float64 XLA run, and
+    the float64 kernel with it (the kernel's correctness at this batch). Returns the report."""
+    runs = {}
+    for dtype in ("float64", "float32"):
+        with jax.enable_x64(dtype == "float64"):
+            cfg, exp = _setup(periods, dtype, loop=loop)
+            params, axes = _friction_batch(cfg, batch)
+            for name, fn in (
+                ("xla", _xla_fn(cfg, exp, axes)),
+                ("fused", _fused_fn(cfg, exp, block_size=block_size)),
+            ):
+                runs[f"{name}_{dtype}"] = jax.tree_util.tree_map(np.asarray, fn(params))
+    ref = runs["xla_float64"]
+    report = {
+        "batch": batch,
+        "periods": periods,
+        "block_size": block_size,
+        "fused_float64_vs_xla_float64": compare(runs["fused_float64"], ref, F64_RTOL),
+        "xla_float32_vs_xla_float64": compare(runs["xla_float32"], ref, F32_RTOL),
+        "fused_float32_vs_xla_float64": compare(runs["fused_float32"], ref, F32_RTOL),
+        "fused_float32_vs_xla_float32": compare(
+            runs["fused_float32"], runs["xla_float32"], F32_RTOL
+        ),
+    }
+    for k, d in report.items():
+        if isinstance(d, dict):
+            _log(
+                f"f64 check {k}: "
+                + ", ".join(f"{n} {d[n]:.2e}" for n in COMPARED)
+                + f", p99 max_abs_error {d['max_abs_error_p99']:.2e}, agree {d['agree']}"
+            )
+    return report
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m benchmarks.bench_fused")
     ap.add_argument("--batches", default=None, help="comma-separated batch sizes")
@@ -162,6 +216,20 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--skip-xla", action="store_true", help="time the fused kernel only")
     ap.add_argument("--selftest", action="store_true", help="only the small comparisons")
+    ap.add_argument(
+        "--reference",
+        choices=["float64", "float32"],
+        default="float64",
+        help="agreement against the float64 XLA run, judged by XLA float32's own distance "
+        "(default), or directly against XLA float32 with fixed tolerances",
+    )
+    ap.add_argument(
+        "--float64-check",
+        type=int,
+        default=None,
+        metavar="BATCH",
+        help="only: XLA and kernel in float64 and float32 at BATCH, each against float64 XLA",
+    )
     ap.add_argument(
         "--json", action="store_true", help="one JSON object on stdout (logs on stderr)"
     )
@@ -186,6 +254,12 @@ def main(argv=None):
         print(json.dumps(out) if args.json else ("selftest passed" if ok else "selftest FAILED"))
         return 0 if ok else 1
     periods = args.periods or 2
+    if args.float64_check:
+        loop = "auto" if backend == "cpu" else "unrolled"
+        bs = int(args.block_size.split(",")[0])
+        out["float64_check"] = float64_check(args.float64_check, periods, bs, loop)
+        print(json.dumps(out) if args.json else "done")
+        return 0 if out["float64_check"]["fused_float64_vs_xla_float64"]["agree"] else 1
     default_batches = [8] if interpret else [65536, 262144]
     batches = [int(b) for b in args.batches.split(",")] if args.batches else default_batches
     block_sizes = [int(b) for b in args.block_size.split(",")]
@@ -204,7 +278,12 @@ def main(argv=None):
     for batch in batches:
         params, axes = _friction_batch(cfg, batch)
         steps = batch * steps_per_rollout
-        ref = None
+        ref = ref64 = None
+        if not args.skip_xla and args.reference == "float64":
+            with jax.enable_x64(True):
+                cfg64, exp64 = _setup(periods, "float64", loop=loop)
+                p64, _ = _friction_batch(cfg64, batch)
+                ref64 = jax.tree_util.tree_map(np.asarray, _xla_fn(cfg64, exp64, axes)(p64))
         if not args.skip_xla:
             t, ref = _time(_xla_fn(cfg, exp, axes), params, steps, args.repeats)
             out["methods"][f"xla/{batch}"] = t
@@ -237,9 +316,20 @@ def main(argv=None):
                 )
                 if ref is not None:
                     d = compare(res, ref, F32_RTOL)
+                    msg += "; vs xla f32 (max rel): " + ", ".join(
+                        f"{k} {d[k]:.2e}" for k in COMPARED
+                    )
+                    if ref64 is not None:
+                        res_np = jax.tree_util.tree_map(np.asarray, res)
+                        ref_np = jax.tree_util.tree_map(np.asarray, ref)
+                        d = dict(vs_xla_float32=d, **compare_spread(res_np, ref_np, ref64))
+                        e, ex = d["vs_float64"], d["xla_float32_vs_float64"]
+                        msg += (
+                            f"; max_abs_error vs f64 {e['max_abs_error']:.2e} "
+                            f"(xla f32 {ex['max_abs_error']:.2e})"
+                        )
                     out["agreement"][f"{key}/{batch}"] = d
                     all_ok = all_ok and d["agree"]
-                    msg += "; vs xla (max rel): " + ", ".join(f"{k} {d[k]:.2e}" for k in COMPARED)
                     msg += f", agree {d['agree']}"
                     x = out["methods"][f"xla/{batch}"]["rollout_steps_per_s"]
                     t["speedup_vs_xla"] = t["rollout_steps_per_s"] / x

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # One device call: environment, then the GPU steps named in STEPS (default: all), each under its
 # own timeout, writing JSON and logs under $OUT (or ./gpu_out).
+#   f64    the kernel and XLA in float64 and float32 at F64_BATCH, each against float64 XLA
 #   xla    the XLA closed-loop benchmark of this tree (and of an older tree in .old/, if present,
 #          for a same-machine ratio); BATCHES=... chooses the batch sizes
 #   fused  the Pallas kernel: self-check against simulate on the GPU, then its benchmark against
@@ -42,6 +43,12 @@ if has fused; then
     --tanh "${FUSED_TANH:-native,exp}" > "$OUT/bench_fused.json" 2> "$OUT/bench_fused.log"
   echo "rc=$?"; tail -n 15 "$OUT/bench_fused.log"; head -c 3000 "$OUT/bench_fused.json"; echo
 fi
+if has f64; then
+  stamp fused-float64-check
+  timeout "${F64_TIMEOUT:-200}" python -m benchmarks.bench_fused --json --periods 2 --block-size 128 \
+    --float64-check "${F64_BATCH:-65536}" > "$OUT/fused_f64.json" 2> "$OUT/fused_f64.log"
+  echo "rc=$?"; tail -n 6 "$OUT/fused_f64.log"
+fi
 if has xla; then
   stamp xla
   run_bench "$ROOT" current
@@ -55,7 +62,7 @@ if has mjx; then
 fi
 if has scale; then
   stamp scale
-  timeout 300 python -m benchmarks.bench_scale --json --out "$OUT/scale" > "$OUT/scale_gpu.json" 2> "$OUT/scale.log"
+  timeout "${SCALE_TIMEOUT:-300}" python -m benchmarks.bench_scale --json --sweeps "${SCALE_SWEEPS:-batch,N,joints}" --out "$OUT/scale" > "$OUT/scale_gpu.json" 2> "$OUT/scale.log"
   echo "rc=$?"; tail -n 25 "$OUT/scale.log"
 fi
 if has grad; then
