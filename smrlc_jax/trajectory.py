@@ -171,7 +171,8 @@ def reference(path, plant, dt: float) -> Reference:
 
         t = jnp.arange(S, dtype=jnp.float64) * dt
         q, qd, qdd = jax.jit(jax.vmap(derivs))(t)
-        qT, qdT, _ = derivs(jnp.asarray(path.T, dtype=jnp.float64))
+        # jitted: evaluated eagerly, the nested jvp compiles each of its ~50 ops on its own (1.2 s)
+        qT, qdT, _ = jax.jit(derivs)(jnp.asarray(path.T, dtype=jnp.float64))
         q, qd, qdd, qT, qdT = (np.asarray(x) for x in (q, qd, qdd, qT, qdT))
     if q.shape[1] != plant.n_dof:
         raise ValueError(
