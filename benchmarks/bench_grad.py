@@ -10,12 +10,15 @@ surrogate at δ = 0.01 (the training law when the user's law is sgn), a Monte-Ca
 friction samples, free Λ, Γ, K, Q, K_L. Each variant is a value of ``Experiment.remat``:
 ``default`` (``remat=True`` = ``sim.default_remat(plant)``, what ``tune`` uses), ``block+acceleration``,
 ``block`` (what ``remat=True`` meant before), … and ``none`` (``remat=False``: every step's
-residuals stored; ``--no-remat`` adds it).
+residuals stored; ``--no-remat`` adds it). A suffix sets how the batch is vmapped: ``@vmap`` one
+vmap over all samples, ``@g64`` groups of 64 one after another; none: what ``tune`` uses
+(``tune.gradient_group()``: groups of 64 on the CPU, one vmap on accelerators).
 
 Per variant, one fresh child process compiles the jitted forward of the loss and its jitted
 ``jax.value_and_grad``, runs them alternately ``--repeats`` times (so both see the same machine
 load) and reports the best and the median of each, the gradient's cost as a multiple of the
-forward (best over best), XLA's estimate of the gradient program's temporary memory
+forward (best over best; and over the best forward of all, one vmap over the batch, from a
+separate forward-only child), XLA's estimate of the gradient program's temporary memory
 (``compiled.memory_analysis()``) and the process's peak resident memory (``ru_maxrss``: it
 includes the interpreter, JAX and both compiled programs; a forward-only child gives the
 baseline). ``--periods-list`` adds a table of memory against the number of periods (one
@@ -39,13 +42,25 @@ DEFAULT_VARIANTS = ("default", "block+acceleration", "block")
 
 
 def _remat(variant: str):
-    return {"none": False, "default": True}.get(variant, variant)
+    v = variant.partition("@")[0]
+    return {"none": False, "default": True}.get(v, v)
+
+
+def _group(variant: str):
+    """Samples per vmapped group: '@vmap' one vmap, '@gN' groups of N, else what tune uses."""
+    from smrlc_jax import tune
+
+    g = variant.partition("@")[2]
+    if g == "vmap":
+        return None
+    return int(g[1:]) if g.startswith("g") else tune.gradient_group()
 
 
 def _label(res: dict) -> str:
-    v = res["variant"]
+    v, _, g = res["variant"].partition("@")
     levels = "+".join(res["remat_levels"])
-    return {"default": f"True = {levels}", "none": "False"}.get(v, v)
+    label = {"default": f"True = {levels}", "none": "False"}.get(v, v)
+    return label + f" (group {res.get('group') or 'all'})"
 
 
 def _problem(batch: int, periods: int):
@@ -85,6 +100,7 @@ def _loss(problem, variant: str, delta: float = 0.01):
             problem.batch,
             reaching=problem.experiment.reaching,
             sim_gains=sim,
+            group=_group(variant),
         )
         return value
 
@@ -111,6 +127,7 @@ def _child(mode: str, variant: str, batch: int, periods: int, repeats: int) -> d
         "mode": mode,
         "variant": variant,
         "remat": _remat(variant),
+        "group": _group(variant),
         "remat_levels": [x for x in ("period", "block", "acceleration") if x in run.remat_levels],
         "batch": batch,
         "periods": periods,
@@ -212,20 +229,22 @@ def main(argv=None) -> int:
     import jax
 
     load0 = os.getloadavg()[0]
-    base = _spawn("forward", "default", args.batch, args.periods, args.repeats)
+    base = _spawn("forward", "default@vmap", args.batch, args.periods, args.repeats)
+    f_best = min(base["forward_s"])
     S = base["steps_per_period"]
     print(
         f"value_and_grad of the tuning loss: batch {args.batch}, {args.periods} periods × {S} "
         f"steps, {base['dtype']}, reaching {base['reaching']}, loop {base['loop']}; "
         f"jax {jax.__version__}, {jax.devices()[0].platform} ({_cpu_model()}, "
         f"{os.cpu_count()} cores), load average {load0:.1f}\n"
-        f"forward alone: best {min(base['forward_s']):.3f} s, peak RSS "
+        f"forward alone (one vmap): best {f_best:.3f} s, peak RSS "
         f"{_mib(base['peak_rss_bytes'])} MiB",
         flush=True,
     )
     rows = []
     print(
         f"{'remat':36s} {'forward s':>9s} {'grad s':>8s} {'grad/fwd':>8s} {'(median)':>8s} "
+        f"{'grad/best fwd':>13s} "
         f"{'XLA temp MiB':>12s} {'RSS compiled':>12s} {'peak RSS MiB':>12s} {'compile s':>9s}"
     )
     for v in variants:
@@ -237,9 +256,10 @@ def main(argv=None) -> int:
         )
         r["grad_over_forward"] = g / f
         r["grad_over_forward_median"] = med
+        r["grad_over_best_forward"] = g / f_best
         rows.append(r)
         print(
-            f"{_label(r):36s} {f:9.3f} {g:8.3f} {g / f:8.1f} {med:8.1f} "
+            f"{_label(r):36s} {f:9.3f} {g:8.3f} {g / f:8.1f} {med:8.1f} {g / f_best:13.1f} "
             f"{_mib(r['grad_xla_temp_bytes']):>12s} {_mib(r['peak_rss_after_compile_bytes']):>12s} "
             f"{_mib(r['peak_rss_bytes']):>12s} {r['grad_compile_s']:9.1f}",
             flush=True,

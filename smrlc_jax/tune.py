@@ -282,12 +282,35 @@ class Observation(NamedTuple):
     rms_torque_step: jnp.ndarray | None  # (B, P, n) RMS of u_k − u_{k−1} (chattering)
 
 
-@functools.partial(ExperimentJit, static_argnames=("exp", "torque_stats"))
-def observe(exp: Experiment, gains: Gains, batch: SampleBatch, torque_stats: bool = False):
-    """``simulate`` vmapped over the samples of ``batch``; one compilation per (exp, flag).
+# Samples per vmapped group in the gradient (``objective``) on the CPU: the reverse pass of one
+# vmap over a large batch runs out of cache (batch 512: 1.9× slower than 8 groups of 64 run one
+# after the other; the forward is fastest fully batched). Accelerators want the whole batch at
+# once. benchmarks/RESULTS.md, "Gradient".
+GRADIENT_GROUP_CPU = 64
+
+
+def gradient_group(backend: str | None = None) -> int | None:
+    """Samples per vmapped group in ``objective`` on ``backend`` (default JAX's): 64 on the CPU,
+    None (one vmap over the batch) elsewhere."""
+    return GRADIENT_GROUP_CPU if (backend or jax.default_backend()) == "cpu" else None
+
+
+@functools.partial(ExperimentJit, static_argnames=("exp", "torque_stats", "group"))
+def observe(
+    exp: Experiment,
+    gains: Gains,
+    batch: SampleBatch,
+    torque_stats: bool = False,
+    group: int | None = None,
+):
+    """``simulate`` vmapped over the samples of ``batch``; one compilation per (exp, flags).
 
     torque_stats: also return per-period torque statistics, from the full-rate trace (costs the
-    trace's memory: B·P·S·n values per field).
+    trace's memory: B·P·S·n values per field). group: run the batch as groups of ``group``
+    samples, vmapped within a group and one group after another (``lax.map``; the last group
+    padded with copies of the last sample, dropped from the result); the per-sample results
+    equal one vmap's to float32 rounding (XLA vectorises vmaps of different sizes differently),
+    None: one vmap over all.
     """
     run = dataclasses.replace(exp, trace=torque_stats)
 
@@ -304,7 +327,15 @@ def observe(exp: Experiment, gains: Gains, batch: SampleBatch, torque_stats: boo
             jnp.sqrt(jnp.mean(du * du, axis=1)),
         )
 
-    out = jax.vmap(one)(batch.plant_params, batch.nominal_params, batch.disturbance, batch.keys)
+    xs = (batch.plant_params, batch.nominal_params, batch.disturbance, batch.keys)
+    n = batch.keys.shape[0]
+    if group is None or group >= n:
+        return Observation(*jax.vmap(one)(*xs))
+    n_groups = -(-n // group)
+    idx = np.minimum(np.arange(n_groups * group), n - 1).reshape(n_groups, group)
+    grouped = jax.tree_util.tree_map(lambda x: x[idx], xs)
+    out = jax.lax.map(lambda g: jax.vmap(one)(*g), grouped)
+    out = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:])[:n], out)
     return Observation(*out)
 
 
@@ -672,16 +703,25 @@ class Problem:
 
 
 def loss_of_gains(
-    loss: Loss, exp: Experiment, gains: Gains, batch, *, reaching: str, sim_gains=None, obs=None
+    loss: Loss,
+    exp: Experiment,
+    gains: Gains,
+    batch,
+    *,
+    reaching: str,
+    sim_gains=None,
+    obs=None,
+    group: int | None = None,
 ):
     """(loss, aux, observation) of ``gains``: the simulation runs ``exp`` with ``sim_gains``
     (default ``gains``; the surrogate's δ goes there), the bound uses ``gains`` and the user's
-    law ``reaching``. observation is None for the bound alone, unless given as ``obs``."""
+    law ``reaching``. observation is None for the bound alone, unless given as ``obs``.
+    group: ``observe``'s (samples per vmapped group; None: one vmap)."""
     total, aux = 0.0, {}
     if loss.uses_simulation:
         g = gains if sim_gains is None else sim_gains
         if obs is None:
-            obs = observe(exp, g, batch, loss.simulated.torque_stats)
+            obs = observe(exp, g, batch, loss.simulated.torque_stats, group)
         v, a = _simulated_loss_jit(loss.simulated, obs)
         total = total + (loss.weight_simulated if loss.kind == "mix" else 1.0) * v
         aux.update({"simulated": v, **a})
@@ -705,6 +745,7 @@ def objective(problem: Problem, theta: dict, delta=None):
         problem.batch,
         reaching=problem.experiment.reaching,
         sim_gains=sim_gains,
+        group=gradient_group(),
     )
     return value, aux
 

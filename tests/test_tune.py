@@ -23,6 +23,9 @@ ROUND_TRIP_RTOL_F64 = 1e-12  # to_gains(to_theta(g)) = g, float64 (a few ulp thr
 GRAD_FD_RTOL_F64 = 2e-5  # ∇L·v against (L(θ+hv) − L(θ−hv))/2h, float64, h = FD_STEP
 FD_STEP = 1e-5  # in θ (relative change of the gains ≈ 1e-5)
 CVAR_RTOL = 1e-6
+GROUPED_RTOL_F32 = (
+    1e-4  # grouped vs one vmap, float32: rounding, amplified by sgn-free boundary law
+)
 
 MC = {
     "plant": {"b": {"dist": "lognormal", "median": 1.0, "sigma": 0.2}},
@@ -145,6 +148,32 @@ def test_gradient_matches_central_differences(name):
     assert math.isfinite(float(value))
     assert abs(analytic) > 0
     np.testing.assert_allclose(analytic, fd, rtol=GRAD_FD_RTOL_F64)
+
+
+def test_grouped_observation_and_gradient_equal_one_vmap(monkeypatch):
+    """observe in groups (lax.map over vmapped groups, last group padded) gives one vmap's
+    per-sample results to float32 rounding (XLA vectorises a vmap of 2 and of 5 differently:
+    an ulp here and there); so do the objective and its gradient in groups (what the CPU uses
+    for large batches)."""
+    assert tune.gradient_group("cpu") == tune.GRADIENT_GROUP_CPU
+    assert tune.gradient_group("gpu") is None
+    prob = _small_problem(tune.Loss("simulated"), n=5)
+    gains = prob.param.to_gains(prob.theta0(), prob.gains)
+    one = tune.observe(prob.train_exp, gains, prob.batch)
+    grouped = tune.observe(prob.train_exp, gains, prob.batch, False, 2)
+    for a, b in zip(jax.tree_util.tree_leaves(grouped), jax.tree_util.tree_leaves(one)):
+        assert a.shape == b.shape
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=GROUPED_RTOL_F32, atol=1e-7)
+    vg = jax.value_and_grad(lambda th: tune.objective(prob, th)[0])
+    monkeypatch.setattr(tune, "gradient_group", lambda backend=None: None)
+    v1, g1 = vg(prob.theta0())
+    monkeypatch.setattr(tune, "gradient_group", lambda backend=None: 2)
+    v2, g2 = vg(prob.theta0())
+    np.testing.assert_allclose(float(v2), float(v1), rtol=GROUPED_RTOL_F32)
+    for k in g1:
+        np.testing.assert_allclose(
+            np.asarray(g2[k]), np.asarray(g1[k]), rtol=GROUPED_RTOL_F32, atol=1e-9
+        )
 
 
 # --- the optimiser ---------------------------------------------------------------------------
