@@ -202,3 +202,25 @@ def test_triton_lowering(base, controller):
         exp, opt, base.gains, _params(base, 200), base.nominal_params, None
     ).lower(lowering_platforms=("cuda",))
     assert "triton" in lowered.as_text()
+
+
+def test_bench_fused_float64_referenced_agreement_can_fail():
+    """bench_fused's float32 verdict (distance to float64 within 1.5× of XLA float32's own):
+    passes a run as far from float64 as XLA's, fails one twice as far or with a diverged flip."""
+    from benchmarks.bench_fused import compare_spread
+    from smrlc_jax.sim import Metrics
+
+    rng = np.random.default_rng(0)
+    ref = Metrics(*(np.full((64, 2, 3), 1.0) for _ in range(4)), np.full((64, 2), 1.0))
+    noise = rng.uniform(-1, 1, (64, 2, 3))
+
+    def shifted(eps):
+        return Metrics(*(1.0 + eps * noise for _ in range(4)), 1.0 + eps * noise[..., 0])
+
+    div = np.zeros(64, bool)
+    xla32 = (shifted(0.01), div)
+    assert compare_spread((shifted(0.01), div), xla32, (ref, div))["agree"]
+    assert not compare_spread((shifted(0.02), div), xla32, (ref, div))["agree"]
+    flipped = div.copy()
+    flipped[3] = True
+    assert not compare_spread((shifted(0.01), flipped), xla32, (ref, div))["agree"]
