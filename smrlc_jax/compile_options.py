@@ -65,12 +65,10 @@ class ExperimentJit:
 
     def __call__(self, *args, **kwargs):
         jitted = self.jit_for(self._experiment(args, kwargs))
-        if jitted is self._plain:
-            return jitted(*args, **kwargs)
         try:
             return jitted(*args, **kwargs)
         except ValueError as err:  # inside a user's jax.jit: options only apply at top level
-            if _NESTED not in str(err):
+            if jitted is self._plain or _NESTED not in str(err):
                 raise
             return self._plain(*args, **kwargs)
 

@@ -161,7 +161,9 @@ def test_grouped_observation_and_gradient_equal_one_vmap(monkeypatch):
     gains = prob.param.to_gains(prob.theta0(), prob.gains)
     one = tune.observe(prob.train_exp, gains, prob.batch)
     grouped = tune.observe(prob.train_exp, gains, prob.batch, False, 2)
-    for a, b in zip(jax.tree_util.tree_leaves(grouped), jax.tree_util.tree_leaves(one)):
+    for a, b in zip(
+        jax.tree_util.tree_leaves(grouped), jax.tree_util.tree_leaves(one), strict=True
+    ):
         assert a.shape == b.shape
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=GROUPED_RTOL_F32, atol=1e-7)
     vg = jax.value_and_grad(lambda th: tune.objective(prob, th)[0])
