@@ -116,14 +116,15 @@ def compare(out, ref, rtol):
 SPREAD_FACTOR = 1.5  # a float32 run may sit this much farther from float64 than XLA's float32
 
 
-def compare_spread(out, xla32, ref64):
+def compare_spread(out, ref64, xla32_vs_64):
     """The kernel's float32 run against the float64 XLA run, judged by how far XLA's own float32
     run is from it: per metric, max relative distance ≤ SPREAD_FACTOR × XLA's (+ 1e-6), and the
     same for the 99th percentile over rollouts. Sgn chattering makes both float32 runs drift
     from float64 by up to ~20 % on single rollouts at 65 536 of them (H100, 2026-12-14), so a
     direct float32-to-float32 tolerance says little; this criterion still fails for a kernel
-    that is wrong by more than float32 rounding explains."""
-    d, d_x = compare(out, ref64, F32_RTOL), compare(xla32, ref64, F32_RTOL)
+    that is wrong by more than float32 rounding explains. xla32_vs_64: ``compare`` of XLA's
+    float32 run with ``ref64``."""
+    d, d_x = compare(out, ref64, F32_RTOL), xla32_vs_64
     ok = d["diverged_mismatch"] <= d_x["diverged_mismatch"]
     for n in COMPARED:
         for k in (n, f"{n}_p99"):
@@ -286,6 +287,7 @@ def main(argv=None):
                 ref64 = jax.tree_util.tree_map(np.asarray, _xla_fn(cfg64, exp64, axes)(p64))
         if not args.skip_xla:
             t, ref = _time(_xla_fn(cfg, exp, axes), params, steps, args.repeats)
+            xla_vs_64 = None if ref64 is None else compare(ref, ref64, F32_RTOL)
             out["methods"][f"xla/{batch}"] = t
             _log(
                 f"xla batch {batch}: {t['rollout_steps_per_s']:.3g} rollout-steps/s, "
@@ -320,9 +322,7 @@ def main(argv=None):
                         f"{k} {d[k]:.2e}" for k in COMPARED
                     )
                     if ref64 is not None:
-                        res_np = jax.tree_util.tree_map(np.asarray, res)
-                        ref_np = jax.tree_util.tree_map(np.asarray, ref)
-                        d = dict(vs_xla_float32=d, **compare_spread(res_np, ref_np, ref64))
+                        d = dict(vs_xla_float32=d, **compare_spread(res, ref64, xla_vs_64))
                         e, ex = d["vs_float64"], d["xla_float32_vs_float64"]
                         msg += (
                             f"; max_abs_error vs f64 {e['max_abs_error']:.2e} "

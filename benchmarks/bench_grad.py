@@ -57,7 +57,7 @@ def _group(variant: str):
 
 
 def _label(res: dict) -> str:
-    v, _, g = res["variant"].partition("@")
+    v = res["variant"].partition("@")[0]
     levels = "+".join(res["remat_levels"])
     label = {"default": f"True = {levels}", "none": "False"}.get(v, v)
     return label + f" (group {res.get('group') or 'all'})"

@@ -207,7 +207,7 @@ def test_triton_lowering(base, controller):
 def test_bench_fused_float64_referenced_agreement_can_fail():
     """bench_fused's float32 verdict (distance to float64 within 1.5× of XLA float32's own):
     passes a run as far from float64 as XLA's, fails one twice as far or with a diverged flip."""
-    from benchmarks.bench_fused import compare_spread
+    from benchmarks.bench_fused import F32_RTOL, compare, compare_spread
     from smrlc_jax.sim import Metrics
 
     rng = np.random.default_rng(0)
@@ -219,8 +219,9 @@ def test_bench_fused_float64_referenced_agreement_can_fail():
 
     div = np.zeros(64, bool)
     xla32 = (shifted(0.01), div)
-    assert compare_spread((shifted(0.01), div), xla32, (ref, div))["agree"]
-    assert not compare_spread((shifted(0.02), div), xla32, (ref, div))["agree"]
+    xla_vs_64 = compare(xla32, (ref, div), F32_RTOL)
+    assert compare_spread((shifted(0.01), div), (ref, div), xla_vs_64)["agree"]
+    assert not compare_spread((shifted(0.02), div), (ref, div), xla_vs_64)["agree"]
     flipped = div.copy()
     flipped[3] = True
-    assert not compare_spread((shifted(0.01), flipped), xla32, (ref, div))["agree"]
+    assert not compare_spread((shifted(0.01), flipped), (ref, div), xla_vs_64)["agree"]
