@@ -63,12 +63,14 @@ def _label(res: dict) -> str:
     return label + f" (group {res.get('group') or 'all'})"
 
 
-def _problem(batch: int, periods: int):
+def _problem(batch: int, periods: int, loop: str = "auto"):
+    import dataclasses
+
     from smrlc_jax import config, tune
     from smrlc_jax.disturbance import spec_from_dict
 
     cfg = config.load(None, experiment={"periods": periods})
-    exp = cfg.experiment
+    exp = dataclasses.replace(cfg.experiment, loop=loop)
     spec = spec_from_dict(
         {"plant": {"b": {"dist": "lognormal", "median": 1.0, "sigma": 0.1}}},
         plant=exp.plant,
@@ -116,11 +118,13 @@ def _rss() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
-def _child(mode: str, variant: str, batch: int, periods: int, repeats: int) -> dict:
+def _child(
+    mode: str, variant: str, batch: int, periods: int, repeats: int, loop: str = "auto"
+) -> dict:
     import jax
     import numpy as np
 
-    problem = _problem(batch, periods)
+    problem = _problem(batch, periods, loop)
     theta = problem.theta0()
     loss, run = _loss(problem, variant)
     out = {
@@ -169,9 +173,10 @@ def _child(mode: str, variant: str, batch: int, periods: int, repeats: int) -> d
     return out
 
 
-def _spawn(mode, variant, batch, periods, repeats) -> dict:
+def _spawn(mode, variant, batch, periods, repeats, loop="auto") -> dict:
     cmd = [sys.executable, "-m", "benchmarks.bench_grad", "--child", mode, "--variant", variant]
     cmd += ["--batch", str(batch), "--periods", str(periods), "--repeats", str(repeats)]
+    cmd += ["--loop", loop]
     t = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=os.environ)
     if proc.returncode != 0:
@@ -214,12 +219,18 @@ def main(argv=None) -> int:
         default=5,
         help="in the memory table, run 'none' (about 0.4 GB per period at batch 64) up to here",
     )
+    ap.add_argument(
+        "--loop",
+        choices=["auto", "rolled", "unrolled"],
+        default="auto",
+        help="Experiment.loop for forward and gradient (auto: rolled on the CPU, unrolled on GPU)",
+    )
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_grad.json"))
     ap.add_argument("--child", choices=["forward", "grad", "memory"], help=argparse.SUPPRESS)
     ap.add_argument("--variant", default="default", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
-        res = _child(args.child, args.variant, args.batch, args.periods, args.repeats)
+        res = _child(args.child, args.variant, args.batch, args.periods, args.repeats, args.loop)
         print(json.dumps(res))
         return 0
     variants = [v for v in args.variants.split(",") if v]
@@ -229,7 +240,7 @@ def main(argv=None) -> int:
     import jax
 
     load0 = os.getloadavg()[0]
-    base = _spawn("forward", "default@vmap", args.batch, args.periods, args.repeats)
+    base = _spawn("forward", "default@vmap", args.batch, args.periods, args.repeats, args.loop)
     f_best = min(base["forward_s"])
     S = base["steps_per_period"]
     print(
@@ -248,7 +259,7 @@ def main(argv=None) -> int:
         f"{'XLA temp MiB':>12s} {'RSS compiled':>12s} {'peak RSS MiB':>12s} {'compile s':>9s}"
     )
     for v in variants:
-        r = _spawn("grad", v, args.batch, args.periods, args.repeats)
+        r = _spawn("grad", v, args.batch, args.periods, args.repeats, args.loop)
         f, g = min(r["forward_s"]), min(r["grad_s"])
         med = (
             sorted(r["grad_s"])[len(r["grad_s"]) // 2]
@@ -273,7 +284,7 @@ def main(argv=None) -> int:
             f"{'RSS compiled':>12s} {'peak RSS MiB':>12s} {'grad s (1 run)':>14s}"
         )
         for P in plist:
-            fwd = _spawn("forward", "default", args.batch, P, 1)
+            fwd = _spawn("forward", "default", args.batch, P, 1, args.loop)
             memory.append(fwd)
             print(
                 f"{P:7d} {P * S:8d} {'(forward only)':36s} {'—':>12s} {'—':>12s} "
@@ -284,7 +295,7 @@ def main(argv=None) -> int:
                 if v == "none" and P > args.none_max_periods:
                     print(f"{P:7d} {P * S:8d} {v:36s} skipped (> --none-max-periods)")
                     continue
-                r = _spawn("memory", v, args.batch, P, 1)
+                r = _spawn("memory", v, args.batch, P, 1, args.loop)
                 memory.append(r)
                 print(
                     f"{P:7d} {P * S:8d} {_label(r):36s} {_mib(r['grad_xla_temp_bytes']):>12s} "

@@ -3,6 +3,10 @@ control (Liu & Lee, ASME JDSMC 2000) in JAX."""
 
 __version__ = "0.1.0"
 
+from smrlc_jax import xla_flags as _xla_flags  # noqa: E402
+
+_xla_flags.apply()  # before anything initialises a JAX backend: see smrlc_jax/xla_flags.py
+
 from smrlc_jax.config import Config, ConfigError, load  # noqa: E402
 from smrlc_jax.control.learning import LearningLaw  # noqa: E402
 from smrlc_jax.disturbance import Disturbance, MonteCarloSpec, sample, spec_from_dict  # noqa: E402

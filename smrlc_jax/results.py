@@ -20,7 +20,7 @@ def provenance(config: dict | None = None, seed: int | None = None) -> dict:
     """Versions, device, host and git commit (when run from a checkout)."""
     import jax
 
-    from smrlc_jax import __version__
+    from smrlc_jax import __version__, xla_flags
 
     dev = jax.devices()[0]
     out = {
@@ -31,6 +31,7 @@ def provenance(config: dict | None = None, seed: int | None = None) -> dict:
         "python": platform.python_version(),
         "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
         "device_count": jax.device_count(),
+        "xla_small_loop_flag": xla_flags.status(),
         "host": platform.node(),
         "git_commit": git_commit(),
     }

@@ -19,6 +19,7 @@ import pytest
 
 from smrlc_jax import disturbance as D
 from smrlc_jax import montecarlo as mc
+from smrlc_jax import xla_flags
 from smrlc_jax.sim import simulate_jit
 from tests.conftest import small_config
 
@@ -44,8 +45,10 @@ _CHILD = """
 import sys
 import numpy as np
 sys.path.insert(0, {root!r})
+import smrlc_jax  # first, as in the parent: its XLA flag precedes jax's start (xla_flags.py)
 import jax
 assert jax.device_count() == 8, jax.devices()
+assert smrlc_jax.xla_flags.status() == {flag!r}, smrlc_jax.xla_flags.status()
 from tests.test_montecarlo import setup
 from smrlc_jax import montecarlo as mc
 cfg, spec = setup()
@@ -102,7 +105,7 @@ def sharded(tmp_path_factory):
     start) so that it overlaps the other tests; the fixture returns (process, output path)."""
     out = tmp_path_factory.mktemp("sharded") / "sharded.npz"
     root = str(Path(__file__).resolve().parents[1])
-    code = _CHILD.format(root=root, n=N, seed=SEED, out=str(out))
+    code = _CHILD.format(root=root, n=N, seed=SEED, out=str(out), flag=xla_flags.status())
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8")
     proc = subprocess.Popen(
         [sys.executable, "-c", textwrap.dedent(code)],

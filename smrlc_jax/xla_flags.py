@@ -1,0 +1,76 @@
+"""One process-wide XLA setting that makes the CPU loops ~1.2-3× faster: set on import.
+
+XLA's CPU runtime runs a compiled program as a sequence of "thunks", one per fused kernel,
+each launched at a cost of ~0.1 µs. The closed loop's inner step is tens of tiny kernels on
+(batch × joints) floats, so at small batch the launches are most of the time. XLA compiles a
+``while`` loop whose cost analysis says it touches fewer than
+``xla_cpu_small_while_loop_byte_threshold`` bytes (1024 by default) into one function instead
+(no per-kernel launch). Raising the threshold so that every loop qualifies made, on the 2-core
+CPU of benchmarks/RESULTS.md ("XLA's small-loop threshold"): a single rollout 3.2× faster,
+batch 64 1.6×, batch 1024 1.2×, batch 8192 1.04×, and the tuning loss's gradient 1.9×.
+
+The threshold is an entry of ``DebugOptions.xla_backend_extra_options``, a map that JAX's
+per-program ``compiler_options`` cannot set; only ``XLA_FLAGS`` can, and XLA reads ``XLA_FLAGS``
+once, when JAX initialises its first backend. So ``import smrlc_jax`` appends the flag to
+``XLA_FLAGS`` when all of these hold (``status()`` says which did not):
+
+- the environment variable ``SMRLC_JAX_XLA_FLAGS`` is not ``0`` (set it to ``0`` to opt out);
+- the user's ``XLA_FLAGS`` names no ``xla_backend_extra_options`` of their own (never
+  overwritten: theirs wins, ours is not added);
+- no JAX backend is initialised yet (otherwise the flag would have no effect; import
+  smrlc_jax before the first JAX computation to get it).
+
+The option is a CPU-backend key; other backends ignore it. Results are the same computation
+compiled by XLA's other CPU code path: equal to float rounding, not bit for bit, to a run
+without it (tests/test_xla_flags.py).
+"""
+
+from __future__ import annotations
+
+import os
+
+THRESHOLD_KEY = "xla_cpu_small_while_loop_byte_threshold"
+THRESHOLD = 1 << 40  # bytes: every loop of a simulation qualifies
+FLAG = f"--xla_backend_extra_options={THRESHOLD_KEY}={THRESHOLD}"
+OPT_OUT = "SMRLC_JAX_XLA_FLAGS"
+
+_status: str | None = None
+
+
+def _backends_initialised() -> bool:
+    try:
+        from jax._src import xla_bridge
+
+        return bool(xla_bridge.backends_are_initialized())
+    except Exception:  # a JAX without this private helper: assume the worst
+        return True
+
+
+def decide(environ, backends_initialised: bool) -> tuple[str | None, str]:
+    """What to do with ``environ`` (a mapping of environment variables): the new ``XLA_FLAGS``
+    value (None: leave it) and a one-line status. Pure; ``apply`` acts on it."""
+    if environ.get(OPT_OUT, "") == "0":
+        return None, f"not set: {OPT_OUT}=0"
+    current = environ.get("XLA_FLAGS", "")
+    if THRESHOLD_KEY in current and FLAG in current.split():
+        return None, "set (already in XLA_FLAGS)"
+    if "xla_backend_extra_options" in current:
+        return None, "not set: XLA_FLAGS names its own xla_backend_extra_options"
+    if backends_initialised:
+        return None, "not set: a JAX backend was initialised before smrlc_jax was imported"
+    return (f"{current} {FLAG}".strip(), "set")
+
+
+def apply() -> str:
+    """Append ``FLAG`` to ``os.environ['XLA_FLAGS']`` where ``decide`` says so; the status."""
+    global _status
+    new, _status = decide(os.environ, _backends_initialised())
+    if new is not None:
+        os.environ["XLA_FLAGS"] = new
+    return _status
+
+
+def status() -> str:
+    """What ``import smrlc_jax`` did with the flag ('set', or 'not set: <why>'), for results
+    files."""
+    return _status if _status is not None else "not applied"
