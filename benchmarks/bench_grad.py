@@ -1,15 +1,17 @@
 """Gradient cost and memory of the tuning loss: the default circle, 10 periods × 10 000 steps.
 
     python -m benchmarks.bench_grad [--batch 64] [--periods 10] [--repeats 5]
-        [--variants default,block+acceleration,block] [--periods-list 2,5,10,20]
-        [--no-remat] [--none-max-periods 5] [--out benchmarks/results/bench_grad.json]
+        [--variants default,period+block,block+acceleration] [--periods-list 2,5,10,20]
+        [--no-remat] [--none-max-periods 5] [--loop auto|rolled|unrolled]
+        [--out benchmarks/results/bench_grad.json]
 
 The loss is what ``tune`` differentiates (``tune.loss_of_gains`` on ``Problem.train_exp``):
 batch-mean last-period RMS error of the R-θ-Z robot on the spatial circle, boundary-layer
 surrogate at δ = 0.01 (the training law when the user's law is sgn), a Monte-Carlo batch of
 friction samples, free Λ, Γ, K, Q, K_L. Each variant is a value of ``Experiment.remat``:
-``default`` (``remat=True`` = ``sim.default_remat(plant)``, what ``tune`` uses), ``block+acceleration``,
-``block`` (what ``remat=True`` meant before), … and ``none`` (``remat=False``: every step's
+``default`` (``remat=True`` = ``sim.default_remat(plant)``, what ``tune`` uses),
+``period+block`` (what ``remat=True`` meant for MJX and planar2 before), ``block+acceleration``,
+any other levels joined by '+', and ``none`` (``remat=False``: every step's
 residuals stored; ``--no-remat`` adds it). A suffix sets how the batch is vmapped: ``@vmap`` one
 vmap over all samples, ``@g64`` groups of 64 one after another; none: what ``tune`` uses
 (``tune.gradient_group()``: groups of 64 on the CPU, one vmap on accelerators).
@@ -38,7 +40,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_VARIANTS = ("default", "block+acceleration", "block")
+DEFAULT_VARIANTS = ("default", "period+block", "block+acceleration")
 
 
 def _remat(variant: str):
@@ -124,6 +126,8 @@ def _child(
     import jax
     import numpy as np
 
+    from smrlc_jax import sim
+
     problem = _problem(batch, periods, loop)
     theta = problem.theta0()
     loss, run = _loss(problem, variant)
@@ -132,7 +136,7 @@ def _child(
         "variant": variant,
         "remat": _remat(variant),
         "group": _group(variant),
-        "remat_levels": [x for x in ("period", "block", "acceleration") if x in run.remat_levels],
+        "remat_levels": [x for x in sim.REMAT_LEVELS if x in run.remat_levels],
         "batch": batch,
         "periods": periods,
         "steps_per_period": run.steps_per_period,

@@ -36,15 +36,17 @@ from smrlc_jax.plants.integrate import INTEGRATORS
 from smrlc_jax.plants.integrate import step as plant_step
 
 DTYPES = ("float32", "float64")
-REMAT_LEVELS = ("period", "block", "acceleration")
+REMAT_LEVELS = ("period", "block", "learning", "acceleration")
 
 
 def default_remat(plant: Plant) -> str:
-    """What ``remat=True`` checkpoints: every period and every block (memory nearly flat in the
-    number of periods) and, for a plant with a diagonal mass matrix, its acceleration (cheap to
-    recompute; with a Cholesky solve, storing it is faster). benchmarks/bench_grad.py."""
-    cheap = plant.mass_diagonal is not None and plant.acceleration_fn is None
-    return "period+block+acceleration" if cheap else "period+block"
+    """What ``remat=True`` checkpoints. Analytic plants: every period and every learning step
+    (one stored state per learning step of the period being differentiated, one per period:
+    memory flat in the number of periods); the fastest sublinear choice measured with the CPU
+    small-loop flag (smrlc_jax/xla_flags.py): R-θ-Z 8.9× the forward vs 10.4× for
+    period+block+acceleration, planar2 6.5× vs 7.4×; equal without the flag. MJX plants (their
+    own q̈): every period and every block, as measured before (benchmarks/bench_grad.py)."""
+    return "period+block" if plant.acceleration_fn is not None else "period+learning"
 
 
 @dataclass(frozen=True)
@@ -63,9 +65,11 @@ class Experiment:
     the forward results are the same bit for bit). False: nothing (every step's residuals are
     stored, ~0.4 GB per period at batch 64); True: ``default_remat(plant)``, what ``tune`` uses;
     or levels joined by '+' from ``REMAT_LEVELS``: ``block`` (each block of R learning steps:
-    one stored state per block, memory linear in the number of periods), ``period`` (each
-    period too: one stored state per period and, while a period is differentiated, one per
-    block of it: memory nearly flat in the number of periods, for one more forward pass),
+    one stored state per block, memory linear in the number of periods), ``learning`` (each
+    learning step, i.e. each a inner steps: one stored state per learning step), ``period``
+    (each period too: one stored state per period and, while a period is differentiated, the
+    finer levels' states of that period only: memory nearly flat in the number of periods, for
+    one more forward pass),
     ``acceleration`` (the plant's q̈ in each substep, analytic plants only: recomputed from
     (q, q̇) instead of storing its intermediates; faster on CPU for a diagonal mass matrix,
     slower with a Cholesky solve). benchmarks/bench_grad.py measures them.
@@ -413,6 +417,9 @@ def simulate(
         if exp.trace:
             out = jax.tree_util.tree_map(lambda z0, z: jnp.concatenate([z0[None], z]), rec0, recs)
         return (c, acc, window), out
+
+    if "learning" in remat:
+        learning_step = jax.checkpoint(learning_step)
 
     def block(state, xs_b):
         c, acc, C_rot, t_off, kp = state

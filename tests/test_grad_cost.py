@@ -38,9 +38,10 @@ def test_remat_levels_and_validation():
     cfg = small_config()
     e = cfg.experiment
     assert dataclasses.replace(e, remat=False).remat_levels == frozenset()
-    assert dataclasses.replace(e, remat=True).remat_levels == {"period", "block", "acceleration"}
-    assert default_remat(e.plant) == "period+block+acceleration"  # R-θ-Z: diagonal mass matrix
-    assert default_remat(PLANAR2) == "period+block"  # Cholesky solve: storing q̈ is cheaper
+    assert dataclasses.replace(e, remat=True).remat_levels == {"period", "learning"}
+    assert default_remat(e.plant) == "period+learning"  # analytic plants (R-θ-Z here)
+    assert default_remat(PLANAR2) == "period+learning"
+    assert dataclasses.replace(e, remat="learning").remat_levels == {"learning"}
     assert dataclasses.replace(e, remat="block").remat_levels == {"block"}
     assert dataclasses.replace(e, remat=NESTED).remat_levels == {"period", "block", "acceleration"}
     with pytest.raises(ValueError, match="remat = 'blocks'"):
@@ -62,10 +63,10 @@ def test_gradient_equal_with_and_without_checkpointing_float32():
     x = jnp.asarray([1.1, 0.9, 1.2], jnp.float32)
     grads = {
         r: np.asarray(jax.jit(jax.grad(_loss(cfg, dataclasses.replace(exp, remat=r))))(x))
-        for r in (False, "block", True, NESTED)
+        for r in (False, "block", "learning", True, NESTED)
     }
     assert np.all(np.abs(grads[False]) > 0)
-    for r in ("block", True, NESTED):
+    for r in ("block", "learning", True, NESTED):
         np.testing.assert_allclose(grads[r], grads[False], rtol=2e-4, atol=1e-7, err_msg=str(r))
 
 
