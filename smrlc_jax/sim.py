@@ -307,9 +307,9 @@ def simulate(
     remat = exp.remat_levels
     # The plant as the integrator sees it. Checkpointing q̈ (an analytic plant's; MJX plants are
     # left as they are) makes the backward of each substep recompute it from (q, q̇) instead of
-    # storing its intermediates, whose stores and loads dominate the reverse pass on CPU: 12 %
-    # less gradient time for the R-θ-Z robot, 13 % more for planar2, whose Cholesky solve costs
-    # more to recompute (benchmarks/bench_grad.py). The forward computation is unchanged.
+    # storing its intermediates: 12 % less gradient time for the R-θ-Z robot under XLA's thunk
+    # runtime, 13 % more for planar2 (Cholesky); with the small-loop flag (xla_flags.py) the
+    # 'learning' checkpoint is faster still (benchmarks/RESULTS.md). The forward is unchanged.
     step_plant = plant
     if "acceleration" in remat and plant.acceleration_fn is None:
         step_plant = dataclasses.replace(

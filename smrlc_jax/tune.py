@@ -8,8 +8,9 @@ The optimiser sees the unconstrained vector θ (one entry per free gain and join
     L(θ) = w_sim · L_sim(g(θ)) + w_bound · L_bound(g(θ))
 
 where g(θ) are the gains (``Parametrization``). L_sim is computed by ``simulate`` on the
-*training* experiment: the user's experiment with ``remat=True`` (periods, blocks of learning
-steps and the plant's q̈ under ``jax.checkpoint``: memory flat in the periods; ``sim.Experiment``), optionally fewer periods (``train_periods``), and, when the user's law
+*training* experiment: the user's experiment with ``remat=True`` (periods and learning steps
+under ``jax.checkpoint``, ``sim.default_remat``: memory flat in the periods; ``sim.Experiment``),
+optionally fewer periods (``train_periods``), and, when the user's law
 is the exact ``sign``, the boundary-layer law s/(|s| + δ_t) (Eq. 36) in its place, with δ_t
 following the surrogate's width schedule (``Surrogate``). jnp.sign has a zero derivative almost
 everywhere, so the gradient of the sign-law loss is no guide; the gradient reported is the exact
