@@ -664,7 +664,9 @@ def main(argv=None) -> int:
     global PLANT_OPTIONS
     PLANT_OPTIONS = args.cpu_fusion_emitters == "plant"
     if args.cpu_fusion_emitters == "off":
-        if "jaxlib" in sys.modules:
+        from smrlc_jax.xla_flags import backends_initialised
+
+        if backends_initialised():
             _log(
                 "note: jax was imported before this script set XLA_FLAGS; the flag applies only if "
                 "no backend has been started yet"

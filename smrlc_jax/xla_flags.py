@@ -37,7 +37,7 @@ OPT_OUT = "SMRLC_JAX_XLA_FLAGS"
 _status: str | None = None
 
 
-def _backends_initialised() -> bool:
+def backends_initialised() -> bool:
     try:
         from jax._src import xla_bridge
 
@@ -64,7 +64,7 @@ def decide(environ, backends_initialised: bool) -> tuple[str | None, str]:
 def apply() -> str:
     """Append ``FLAG`` to ``os.environ['XLA_FLAGS']`` where ``decide`` says so; the status."""
     global _status
-    new, _status = decide(os.environ, _backends_initialised())
+    new, _status = decide(os.environ, backends_initialised())
     if new is not None:
         os.environ["XLA_FLAGS"] = new
     return _status
