@@ -14,7 +14,9 @@ per-program ``compiler_options`` cannot set; only ``XLA_FLAGS`` can, and XLA rea
 once, when JAX initialises its first backend. So ``import smrlc_jax`` appends the flag to
 ``XLA_FLAGS`` when all of these hold (``status()`` says which did not):
 
-- the environment variable ``SMRLC_JAX_XLA_FLAGS`` is not ``0`` (set it to ``0`` to opt out);
+- the environment variable ``SMRLC_JAX_XLA_FLAGS`` is not ``0`` (set it to ``0`` to opt out; it
+  does not remove the flag from an ``XLA_FLAGS`` that already holds it, e.g. one inherited from a
+  parent process that imported smrlc_jax);
 - the user's ``XLA_FLAGS`` names no ``xla_backend_extra_options`` of their own (never
   overwritten: theirs wins, ours is not added);
 - no JAX backend is initialised yet (otherwise the flag would have no effect; import
@@ -49,11 +51,11 @@ def backends_initialised() -> bool:
 def decide(environ, backends_initialised: bool) -> tuple[str | None, str]:
     """What to do with ``environ`` (a mapping of environment variables): the new ``XLA_FLAGS``
     value (None: leave it) and a one-line status. Pure; ``apply`` acts on it."""
+    current = environ.get("XLA_FLAGS", "")
+    if FLAG in current.split():  # inherited, e.g. by a subprocess of a process that imported us
+        return None, "set"
     if environ.get(OPT_OUT, "") == "0":
         return None, f"not set: {OPT_OUT}=0"
-    current = environ.get("XLA_FLAGS", "")
-    if THRESHOLD_KEY in current and FLAG in current.split():
-        return None, "set (already in XLA_FLAGS)"
     if "xla_backend_extra_options" in current:
         return None, "not set: XLA_FLAGS names its own xla_backend_extra_options"
     if backends_initialised:

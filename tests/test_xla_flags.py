@@ -77,7 +77,10 @@ def test_decide_leaves_the_environment_alone(environ, initialised, why):
 
 def test_decide_recognises_an_inherited_flag():
     new, status = xla_flags.decide({"XLA_FLAGS": xla_flags.FLAG}, backends_initialised=True)
-    assert new is None and status.startswith("set")
+    assert new is None and status == "set"
+    # the opt-out cannot take back a flag that is already in effect: the status says so
+    env = {"XLA_FLAGS": xla_flags.FLAG, xla_flags.OPT_OUT: "0"}
+    assert xla_flags.decide(env, backends_initialised=False) == (None, "set")
 
 
 @pytest.fixture(scope="module")
