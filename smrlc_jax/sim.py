@@ -43,8 +43,8 @@ def default_remat(plant: Plant) -> str:
     """What ``remat=True`` checkpoints. Analytic plants: every period and every learning step
     (one stored state per learning step of the period being differentiated, one per period:
     memory flat in the number of periods); the fastest sublinear choice measured with the CPU
-    small-loop flag (smrlc_jax/xla_flags.py): R-θ-Z 8.9× the forward vs 10.4× for
-    period+block+acceleration, planar2 6.5× vs 7.4×; equal without the flag. MJX plants (their
+    small-loop flag (smrlc_jax/xla_flags.py): R-θ-Z 9.0× the forward at batch 64 vs 10.4-10.9×
+    for period+block+acceleration, planar2 6.5× vs 7.4×; equal without the flag. MJX plants (their
     own q̈): every period and every block, as measured before (benchmarks/bench_grad.py)."""
     return "period+block" if plant.acceleration_fn is not None else "period+learning"
 
@@ -71,8 +71,9 @@ class Experiment:
     finer levels' states of that period only: memory nearly flat in the number of periods, for
     one more forward pass),
     ``acceleration`` (the plant's q̈ in each substep, analytic plants only: recomputed from
-    (q, q̇) instead of storing its intermediates; faster on CPU for a diagonal mass matrix,
-    slower with a Cholesky solve). benchmarks/bench_grad.py measures them.
+    (q, q̇) instead of storing its intermediates; faster on CPU for a diagonal mass matrix
+    under XLA's default loops, slower with a Cholesky solve, and no help with the small-loop
+    flag). benchmarks/bench_grad.py measures them.
     """
 
     plant: Plant

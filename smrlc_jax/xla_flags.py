@@ -6,8 +6,8 @@ each launched at a cost of ~0.1 µs. The closed loop's inner step is tens of tin
 ``while`` loop whose cost analysis says it touches fewer than
 ``xla_cpu_small_while_loop_byte_threshold`` bytes (1024 by default) into one function instead
 (no per-kernel launch). Raising the threshold so that every loop qualifies made, on the 2-core
-CPU of benchmarks/RESULTS.md ("XLA's small-loop threshold"): a single rollout 3.2× faster,
-batch 64 1.6×, batch 1024 1.2×, batch 8192 1.04×, and the tuning loss's gradient 1.9×.
+CPU of benchmarks/RESULTS.md ("XLA's small-loop threshold on the CPU"): a single rollout 3.1×
+faster, batch 64 1.5×, batch 1024 1.2×, batch 8192 1.06×, and the tuning loss's gradient 1.9×.
 
 The threshold is an entry of ``DebugOptions.xla_backend_extra_options``, a map that JAX's
 per-program ``compiler_options`` cannot set; only ``XLA_FLAGS`` can, and XLA reads ``XLA_FLAGS``
@@ -40,6 +40,7 @@ _status: str | None = None
 
 
 def backends_initialised() -> bool:
+    """Whether JAX has started a backend (after which XLA_FLAGS is no longer read)."""
     try:
         from jax._src import xla_bridge
 
