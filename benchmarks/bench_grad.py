@@ -30,6 +30,7 @@ gradient run per point). Results: printed, and written as JSON.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -66,8 +67,6 @@ def _label(res: dict) -> str:
 
 
 def _problem(batch: int, periods: int, loop: str = "auto"):
-    import dataclasses
-
     from smrlc_jax import config, tune
     from smrlc_jax.disturbance import spec_from_dict
 
@@ -88,8 +87,6 @@ def _problem(batch: int, periods: int, loop: str = "auto"):
 
 
 def _loss(problem, variant: str, delta: float = 0.01):
-    import dataclasses
-
     from smrlc_jax import tune
 
     run = dataclasses.replace(problem.train_exp, remat=_remat(variant))

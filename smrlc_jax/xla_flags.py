@@ -22,7 +22,8 @@ once, when JAX initialises its first backend. So ``import smrlc_jax`` appends th
 - no JAX backend is initialised yet (otherwise the flag would have no effect; import
   smrlc_jax before the first JAX computation to get it).
 
-The option is a CPU-backend key; other backends ignore it. Results are the same computation
+The option is a CPU-backend key: an H100 run with it in XLA_FLAGS compiled and ran as before
+(fused kernel 2.57·10¹⁰ against 2.58·10¹⁰ rollout-steps/s, benchmarks/RESULTS.md). Results are the same computation
 compiled by XLA's other CPU code path: equal to float rounding, not bit for bit, to a run
 without it (tests/test_xla_flags.py).
 """

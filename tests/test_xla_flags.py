@@ -22,10 +22,9 @@ import smrlc_jax
 import jax
 jax.config.update("jax_enable_x64", True)
 import numpy as np
-from smrlc_jax import config, sim, xla_flags
-cfg = config.load(None, experiment={"periods": 2, "dtype": "float64"},
-                  timing={"dt": 0.002, "substeps": 2},
-                  trajectory={"T": 2.0, "v_max": 0.4}, learning={"N": 20})
+from smrlc_jax import sim, xla_flags
+from tests.conftest import small_config
+cfg = small_config(experiment={"periods": 2, "dtype": "float64"})
 args = (cfg.experiment, cfg.gains, cfg.plant_params, cfg.nominal_params)
 hlo = sim.simulate_jit.lower(*args).compile().as_text()
 res = sim.simulate_jit(*args)
@@ -39,15 +38,21 @@ print(json.dumps({
 """
 
 
-def _probe(**env) -> dict:
+def _run(code: str, **env) -> list[str]:
+    """``code`` in a fresh Python whose environment is ours without XLA_FLAGS and the opt-out,
+    plus ``env``; its stdout lines."""
     full = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", xla_flags.OPT_OUT)}
     full.update(env)
     full["PYTHONPATH"] = str(ROOT) + os.pathsep + full.get("PYTHONPATH", "")
     out = subprocess.run(
-        [sys.executable, "-c", PROBE], capture_output=True, text=True, env=full, cwd=ROOT
+        [sys.executable, "-c", code], capture_output=True, text=True, env=full, cwd=ROOT
     )
     assert out.returncode == 0, out.stderr[-3000:]
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    return out.stdout.strip().splitlines()
+
+
+def _probe(**env) -> dict:
+    return json.loads(_run(PROBE, **env)[-1])
 
 
 def test_decide_sets_the_flag_on_a_clean_environment():
@@ -107,14 +112,9 @@ def test_flag_changes_results_only_by_rounding(probes):
 
 def test_users_extra_options_are_not_overwritten():
     user = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=2048"
-    full = {k: v for k, v in os.environ.items() if k != xla_flags.OPT_OUT}
-    full["XLA_FLAGS"] = user
-    full["PYTHONPATH"] = str(ROOT) + os.pathsep + full.get("PYTHONPATH", "")
     code = (
         "import os, smrlc_jax; print(os.environ['XLA_FLAGS']); print(smrlc_jax.xla_flags.status())"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=full)
-    assert out.returncode == 0, out.stderr[-2000:]
-    flags, status = out.stdout.strip().splitlines()[-2:]
+    flags, status = _run(code, XLA_FLAGS=user)[-2:]
     assert flags == user
     assert "its own" in status
