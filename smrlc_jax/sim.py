@@ -242,7 +242,8 @@ def _reference_tables(exp: Experiment, dtype):
     fk = exp.plant.forward_kinematics
     if fk is not None:
         with jax.enable_x64(True), jax.ensure_compile_time_eval():
-            p_d = np.asarray(jax.vmap(fk)(jnp.asarray(ref.q)))
+            # jit: evaluated now even under an outer vmap (a custom_jvp in fk would stage there)
+            p_d = np.asarray(jax.jit(jax.vmap(fk))(jnp.asarray(ref.q)))
     else:
         p_d = np.zeros((ref.q.shape[0], 1))
     return ref, p_d

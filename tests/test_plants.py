@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from smrlc_jax.plants import PLANAR2, PLANAR2_LAGRANGIAN, PLANTS, RTZ, RTZ_LAGRANGIAN
-from smrlc_jax.plants.base import solve_spd
+from smrlc_jax.plants import PLANAR2, PLANAR2_LAGRANGIAN, PLANTS, RTZ, RTZ_LAGRANGIAN, planar2, rtz
+from smrlc_jax.plants.base import matvec, solve_spd, unrolled_sum, vec
 from smrlc_jax.plants.integrate import step
 
 RTOL_F32 = 1e-5  # float32 closed form against autodiff: a few ulps of the larger terms
@@ -31,6 +31,75 @@ def test_christoffel_equals_closed_form(closed, lagr):
     G2 = jax.vmap(lambda a: lagr.gravity(p, a))(q)
     np.testing.assert_allclose(C1, C2, rtol=RTOL_F32, atol=1e-5)
     np.testing.assert_allclose(G1, G2, rtol=RTOL_F32, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "closed,lagr,module",
+    [(RTZ, RTZ_LAGRANGIAN, rtz), (PLANAR2, PLANAR2_LAGRANGIAN, planar2)],
+)
+def test_closed_form_bias_equals_matrix_form(closed, lagr, module):
+    """C q̇ + G: the closed-form vector equals the closed-form C's and the Christoffel C's matrix
+    form; the plant's ``bias`` (matrix-form values, closed-form derivatives) has the matrix
+    form's values bit for bit and its reverse-mode derivative to float32 rounding."""
+    assert closed.bias_fn is not None and lagr.bias_fn is None
+    p = closed.default_params()
+    q, qd = _states(closed, seed=4)
+    w = jnp.arange(1.0, closed.n_dof + 1.0)
+
+    def matrix_form(plant, a, b):
+        return matvec(plant.coriolis(p, a, b), b) + plant.gravity(p, a)
+
+    def closed_vec(a, b):
+        return module.bias_closed_form(p, a, b)
+
+    def closed_mat(a, b):
+        return matrix_form(closed, a, b)
+
+    np.testing.assert_array_equal(
+        jax.vmap(lambda a, b: closed.bias(p, a, b))(q, qd), jax.vmap(closed_mat)(q, qd)
+    )
+    for other in (closed_mat, lambda a, b: matrix_form(lagr, a, b)):
+        np.testing.assert_allclose(
+            jax.vmap(closed_vec)(q, qd), jax.vmap(other)(q, qd), rtol=RTOL_F32, atol=1e-5
+        )
+        g1 = jax.vmap(jax.grad(lambda a, b: w @ closed.bias(p, a, b), argnums=(0, 1)))(q, qd)
+        g2 = jax.vmap(jax.grad(lambda a, b: w @ other(a, b), argnums=(0, 1)))(q, qd)
+        for x, y in zip(g1, g2, strict=True):
+            np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-4)
+    j1 = jax.jacfwd(lambda a: closed.bias(p, a, qd[0]))(q[0])
+    j2 = jax.jacfwd(lambda a: closed_mat(a, qd[0]))(q[0])
+    np.testing.assert_allclose(j1, j2, rtol=1e-4, atol=1e-4)
+
+
+def test_vec_and_unrolled_sum_derivatives_equal_stack_and_sum():
+    """vec and unrolled_sum carry their own derivative rules (reverse mode transposes them into
+    slices and a broadcast): forward and reverse mode equal jnp.stack's and jnp.sum's."""
+    rng = np.random.default_rng(5)
+    a, b = (jnp.asarray(rng.normal(size=4), jnp.float32) for _ in range(2))
+    x = jnp.asarray(rng.normal(size=(5, 4, 3)), jnp.float32)
+    W = jnp.asarray(rng.normal(size=(4, 3)), jnp.float32)
+
+    def f_vec(a, b):  # a zero entry, a repeated one, a product
+        return jnp.sum(W * vec([a * b, 0, jnp.sin(a)]))
+
+    def f_stack(a, b):
+        return jnp.sum(W * jnp.stack([a * b, jnp.zeros_like(a), jnp.sin(a)], -1))
+
+    np.testing.assert_allclose(f_vec(a, b), f_stack(a, b), rtol=1e-6)
+    for ga, gb in zip(
+        jax.grad(f_vec, (0, 1))(a, b), jax.grad(f_stack, (0, 1))(a, b), strict=True
+    ):
+        np.testing.assert_allclose(ga, gb, rtol=1e-6)
+    np.testing.assert_allclose(
+        jax.jacfwd(f_vec)(a, b), jax.jacfwd(f_stack)(a, b), rtol=1e-6, atol=1e-7
+    )
+    for axis in (0, 1, -1):
+        g = jax.grad(lambda y: jnp.sum(jnp.cos(unrolled_sum(y, axis))))(x)
+        g_ref = jax.grad(lambda y: jnp.sum(jnp.cos(jnp.sum(y, axis))))(x)
+        np.testing.assert_allclose(g, g_ref, rtol=1e-5, atol=1e-6)
+        jv = jax.jvp(lambda y: unrolled_sum(jnp.sin(y), axis), (x,), (W + 0 * x,))[1]
+        jv_ref = jax.jvp(lambda y: jnp.sum(jnp.sin(y), axis), (x,), (W + 0 * x,))[1]
+        np.testing.assert_allclose(jv, jv_ref, rtol=1e-5, atol=1e-6)
 
 
 def test_rtz_coriolis_vector_matches_theory():

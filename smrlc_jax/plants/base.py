@@ -10,6 +10,7 @@ the same ``Plant`` with two parameter sets.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -74,25 +75,66 @@ class Plant:
         return solve_spd(self.mass_matrix(p, q), rhs)
 
 
+def with_derivatives_of(value_fn: Callable, derivative_fn: Callable) -> Callable:
+    """A function with ``value_fn``'s values and ``derivative_fn``'s derivatives (forward and
+    reverse mode); the two must be the same function in exact arithmetic (tested per plant).
+
+    The plants' C(q, q̇) q̇ + G(q) uses it: values from the Christoffel matrix times q̇ (the
+    rounding every result so far was computed with, bit for bit the same on any number of
+    devices), derivatives from the closed-form vector, whose reverse mode is about a third
+    cheaper than the 3 × 3 matrix's (benchmarks/bench_grad.py).
+    """
+    f = jax.custom_jvp(value_fn)
+
+    @f.defjvp
+    def _jvp(primals, tangents):
+        return value_fn(*primals), jax.jvp(derivative_fn, primals, tangents)[1]
+
+    return f
+
+
 def vec(xs):
     """Stack n scalars (or equal-shape arrays) into a vector along a new last axis, as a sum of
     scaled unit vectors; entries given as the Python number 0 are skipped.
 
     Same value as ``jnp.stack(xs, -1)``, but elementwise: XLA fuses it into its consumers,
-    whereas a concatenate ends a GPU fusion (one more kernel per substep).
+    whereas a concatenate ends a GPU fusion (one more kernel per substep). Its derivative is
+    ``jnp.stack`` of the tangents, so that reverse mode transposes it into slices of the
+    cotangent; the transpose of the sum of unit vectors would be a reduction per entry, and each
+    reduction ends an XLA fusion of the backward pass (benchmarks/bench_grad.py).
     """
     n = len(xs)
     ref = next((x for x in xs if not isinstance(x, int | float)), None)
     if ref is None:
         raise ValueError("vec needs at least one array entry (the Python-number entries are zeros)")
     dtype = jnp.result_type(ref)
+    shape = jnp.shape(ref)
+    idx = tuple(i for i, x in enumerate(xs) if not (isinstance(x, int | float) and x == 0))
+    if not idx:
+        return jnp.zeros(shape + (n,), dtype)
+    arrays = [jnp.broadcast_to(jnp.asarray(xs[i], dtype), shape) for i in idx]
+    return _vec(n, idx, *arrays)
+
+
+def _vec_value(n, idx, *xs):
     out = None
-    for i, x in enumerate(xs):
-        if isinstance(x, int | float) and x == 0:
-            continue
-        term = jnp.asarray(x, dtype)[..., None] * jnp.asarray(np.eye(n)[i], dtype)
+    for i, x in zip(idx, xs, strict=True):
+        term = x[..., None] * jnp.asarray(np.eye(n)[i], x.dtype)
         out = term if out is None else out + term
-    return out if out is not None else jnp.zeros(jnp.shape(ref) + (n,), dtype)
+    return out
+
+
+_vec = functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))(_vec_value)
+
+
+@_vec.defjvp
+def _vec_jvp(n, idx, primals, tangents):
+    x0 = primals[0]
+    zero = jnp.zeros(jnp.shape(x0), x0.dtype)
+    cols = [zero] * n
+    for i, t in zip(idx, tangents, strict=True):
+        cols[i] = t
+    return _vec(n, idx, *primals), jnp.stack(cols, axis=-1)
 
 
 def mat(rows):
@@ -113,12 +155,27 @@ def matvec(A, x):
 
 
 def unrolled_sum(x, axis=0):
-    """Σ over a small static axis as a chain of adds (fusible, unlike a reduction)."""
+    """Σ over a small static axis as a chain of adds (fusible, unlike a reduction).
+
+    Its derivative is ``jnp.sum`` of the tangent, whose transpose is a broadcast of the
+    cotangent; the chain's own transpose would pad each slice back to the full shape and add
+    them (quadratic in the axis length; benchmarks/bench_grad.py).
+    """
+    return _unrolled_sum(axis % jnp.ndim(x), x)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _unrolled_sum(axis, x):
     x = jnp.moveaxis(x, axis, 0)
     out = x[0]
     for i in range(1, x.shape[0]):
         out = out + x[i]
     return out
+
+
+@_unrolled_sum.defjvp
+def _unrolled_sum_jvp(axis, primals, tangents):
+    return _unrolled_sum(axis, *primals), jnp.sum(tangents[0], axis=axis)
 
 
 def solve_spd(A, b):

@@ -12,7 +12,15 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from smrlc_jax.plants.base import Plant, lagrangian_plant, mat, vec, viscous_coulomb
+from smrlc_jax.plants.base import (
+    Plant,
+    lagrangian_plant,
+    mat,
+    matvec,
+    with_derivatives_of,
+    vec,
+    viscous_coulomb,
+)
 
 
 class Planar2Params(NamedTuple):
@@ -59,6 +67,18 @@ def coriolis(p: Planar2Params, q, qd):
     _, lc2, _, _ = _inertias(p)
     h = -p.m2 * p.l1 * lc2 * jnp.sin(q[1])
     return mat([[h * qd[1], h * (qd[0] + qd[1])], [-h * qd[0], 0]])
+
+
+def bias_closed_form(p: Planar2Params, q, qd):
+    """C(q, q̇) q̇ + G(q) in closed form (N·m): [h q̇2 (2q̇1 + q̇2), −h q̇1²] + G; equal to
+    ``coriolis`` times q̇ plus ``gravity`` in exact arithmetic, without the 2 × 2 matrix."""
+    _, lc2, _, _ = _inertias(p)
+    h = -p.m2 * p.l1 * lc2 * jnp.sin(q[1])
+    return vec([h * qd[1] * (2 * qd[0] + qd[1]), -h * qd[0] ** 2]) + gravity(p, q)
+
+
+def _bias_matrix_form(p: Planar2Params, q, qd):
+    return matvec(coriolis(p, q, qd), qd) + gravity(p, q)
 
 
 def potential(p: Planar2Params, q):
@@ -112,5 +132,8 @@ _COMMON = dict(
     inverse_kinematics=inverse_kinematics,
 )
 
-PLANAR2 = Plant(name="planar2", coriolis=coriolis, gravity=gravity, **_COMMON)
+bias = with_derivatives_of(_bias_matrix_form, bias_closed_form)
+"""C(q, q̇) q̇ + G(q) (N·m): values of the matrix form, derivatives of the closed form."""
+
+PLANAR2 = Plant(name="planar2", coriolis=coriolis, gravity=gravity, bias_fn=bias, **_COMMON)
 PLANAR2_LAGRANGIAN = lagrangian_plant(name="planar2_lagrangian", potential=potential, **_COMMON)

@@ -14,7 +14,15 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from smrlc_jax.plants.base import Plant, lagrangian_plant, mat, vec, viscous_coulomb
+from smrlc_jax.plants.base import (
+    Plant,
+    lagrangian_plant,
+    mat,
+    matvec,
+    with_derivatives_of,
+    vec,
+    viscous_coulomb,
+)
 
 
 class RTZParams(NamedTuple):
@@ -72,6 +80,22 @@ def gravity(p: RTZParams, q):
     return vec([0, 0, p.M4 * p.g + 0.0 * q[0]])
 
 
+def bias_closed_form(p: RTZParams, q, qd):
+    """C(q, q̇) q̇ + G(q) = [2 m34 R Ṙ θ̇, −m34 R θ̇², M4 g] in closed form (N·m, N, N): equal to
+    ``coriolis`` times q̇ plus ``gravity`` in exact arithmetic, without the 3 × 3 matrix."""
+    m34R = (p.M3 + p.M4) * q[1]
+    th_d, R_d = qd[0], qd[1]
+    return vec([2.0 * (m34R * R_d) * th_d, -((m34R * th_d) * th_d), p.M4 * p.g + 0.0 * m34R])
+
+
+def _bias_matrix_form(p: RTZParams, q, qd):
+    return matvec(coriolis(p, q, qd), qd) + gravity(p, q)
+
+
+bias = with_derivatives_of(_bias_matrix_form, bias_closed_form)
+"""C(q, q̇) q̇ + G(q) (N·m, N, N): values of the matrix form, derivatives of the closed form."""
+
+
 def potential(p: RTZParams, q):
     """U(q) = M4 g Z (J)."""
     return p.M4 * p.g * q[2]
@@ -101,7 +125,14 @@ _COMMON = dict(
     inverse_kinematics=inverse_kinematics,
 )
 
-RTZ = Plant(name="rtz", coriolis=coriolis, gravity=gravity, mass_diagonal=mass_diagonal, **_COMMON)
+RTZ = Plant(
+    name="rtz",
+    coriolis=coriolis,
+    gravity=gravity,
+    bias_fn=bias,
+    mass_diagonal=mass_diagonal,
+    **_COMMON,
+)
 """The R-θ-Z robot in closed form."""
 
 RTZ_LAGRANGIAN = lagrangian_plant(name="rtz_lagrangian", potential=potential, **_COMMON)
