@@ -63,7 +63,7 @@ def test_closed_form_bias_equals_matrix_form(closed, lagr, module):
             jax.vmap(closed_vec)(q, qd), jax.vmap(other)(q, qd), rtol=RTOL_F32, atol=1e-5
         )
         g1 = jax.vmap(jax.grad(lambda a, b: w @ closed.bias(p, a, b), argnums=(0, 1)))(q, qd)
-        g2 = jax.vmap(jax.grad(lambda a, b: w @ other(a, b), argnums=(0, 1)))(q, qd)
+        g2 = jax.vmap(jax.grad(lambda a, b, f=other: w @ f(a, b), argnums=(0, 1)))(q, qd)
         for x, y in zip(g1, g2, strict=True):
             np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-4)
     j1 = jax.jacfwd(lambda a: closed.bias(p, a, qd[0]))(q[0])
@@ -86,19 +86,17 @@ def test_vec_and_unrolled_sum_derivatives_equal_stack_and_sum():
         return jnp.sum(W * jnp.stack([a * b, jnp.zeros_like(a), jnp.sin(a)], -1))
 
     np.testing.assert_allclose(f_vec(a, b), f_stack(a, b), rtol=1e-6)
-    for ga, gb in zip(
-        jax.grad(f_vec, (0, 1))(a, b), jax.grad(f_stack, (0, 1))(a, b), strict=True
-    ):
+    for ga, gb in zip(jax.grad(f_vec, (0, 1))(a, b), jax.grad(f_stack, (0, 1))(a, b), strict=True):
         np.testing.assert_allclose(ga, gb, rtol=1e-6)
     np.testing.assert_allclose(
         jax.jacfwd(f_vec)(a, b), jax.jacfwd(f_stack)(a, b), rtol=1e-6, atol=1e-7
     )
     for axis in (0, 1, -1):
-        g = jax.grad(lambda y: jnp.sum(jnp.cos(unrolled_sum(y, axis))))(x)
-        g_ref = jax.grad(lambda y: jnp.sum(jnp.cos(jnp.sum(y, axis))))(x)
+        g = jax.grad(lambda y, ax=axis: jnp.sum(jnp.cos(unrolled_sum(y, ax))))(x)
+        g_ref = jax.grad(lambda y, ax=axis: jnp.sum(jnp.cos(jnp.sum(y, ax))))(x)
         np.testing.assert_allclose(g, g_ref, rtol=1e-5, atol=1e-6)
-        jv = jax.jvp(lambda y: unrolled_sum(jnp.sin(y), axis), (x,), (W + 0 * x,))[1]
-        jv_ref = jax.jvp(lambda y: jnp.sum(jnp.sin(y), axis), (x,), (W + 0 * x,))[1]
+        jv = jax.jvp(lambda y, ax=axis: unrolled_sum(jnp.sin(y), ax), (x,), (W + 0 * x,))[1]
+        jv_ref = jax.jvp(lambda y, ax=axis: jnp.sum(jnp.sin(y), ax), (x,), (W + 0 * x,))[1]
         np.testing.assert_allclose(jv, jv_ref, rtol=1e-5, atol=1e-6)
 
 

@@ -17,9 +17,9 @@ from smrlc_jax.plants.base import (
     lagrangian_plant,
     mat,
     matvec,
-    with_derivatives_of,
     vec,
     viscous_coulomb,
+    with_derivatives_of,
 )
 
 
