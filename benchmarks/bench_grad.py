@@ -14,7 +14,7 @@ friction samples, free Λ, Γ, K, Q, K_L. Each variant is a value of ``Experimen
 any other levels joined by '+', and ``none`` (``remat=False``: every step's
 residuals stored; ``--no-remat`` adds it). A suffix sets how the batch is vmapped: ``@vmap`` one
 vmap over all samples, ``@g64`` groups of 64 one after another; none: what ``tune`` uses
-(``tune.gradient_group()``: groups of 64 on the CPU, one vmap on accelerators).
+(``tune.gradient_group()``: groups of 8 on the CPU, one vmap on accelerators).
 
 Per variant, one fresh child process compiles the jitted forward of the loss and its jitted
 ``jax.value_and_grad``, runs them alternately ``--repeats`` times (so both see the same machine

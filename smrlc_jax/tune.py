@@ -285,9 +285,12 @@ class Observation(NamedTuple):
 
 # Samples per vmapped group in the gradient (``objective``) on the CPU: the reverse pass of one
 # vmap over a large batch runs out of cache (batch 512: 1.9× slower than 8 groups of 64 run one
-# after the other; the forward is fastest fully batched). Accelerators want the whole batch at
-# once. benchmarks/RESULTS.md, "Gradient".
-GRADIENT_GROUP_CPU = 64
+# after the other; the forward is fastest fully batched), and XLA's CPU code for vmaps of 16 or
+# 32 rollouts runs slower than for 8 (tuning-loss gradient, 10 periods: batch 16 0.30 s in groups
+# of 8 against 0.50 s in one vmap; batch 64 1.21 s against 2.0 s in groups of 16 and 1.26 s in
+# one group of 64; batch 256 4.83 s against 5.10 s in groups of 64). Accelerators want the whole
+# batch at once. benchmarks/RESULTS.md, "Gradient".
+GRADIENT_GROUP_CPU = 8
 
 
 def gradient_group(backend: str | None = None) -> int | None:
