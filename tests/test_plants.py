@@ -91,6 +91,8 @@ def test_vec_and_unrolled_sum_derivatives_equal_stack_and_sum():
     np.testing.assert_allclose(
         jax.jacfwd(f_vec)(a, b), jax.jacfwd(f_stack)(a, b), rtol=1e-6, atol=1e-7
     )
+    mixed = vec([a, 2.0, jnp.float32(3.0)])  # entries of different shapes broadcast together
+    np.testing.assert_array_equal(mixed, jnp.stack([a, 2 + 0 * a, 3 + 0 * a], -1))
     for axis in (0, 1, -1):
         g = jax.grad(lambda y, ax=axis: jnp.sum(jnp.cos(unrolled_sum(y, ax))))(x)
         g_ref = jax.grad(lambda y, ax=axis: jnp.sum(jnp.cos(jnp.sum(y, ax))))(x)

@@ -108,10 +108,10 @@ def vec(xs):
     if ref is None:
         raise ValueError("vec needs at least one array entry (the Python-number entries are zeros)")
     dtype = jnp.result_type(ref)
-    shape = jnp.shape(ref)
     idx = tuple(i for i, x in enumerate(xs) if not (isinstance(x, int | float) and x == 0))
     if not idx:
-        return jnp.zeros(shape + (n,), dtype)
+        return jnp.zeros(jnp.shape(ref) + (n,), dtype)
+    shape = jnp.broadcast_shapes(*(jnp.shape(xs[i]) for i in idx))  # entries broadcast together
     arrays = [jnp.broadcast_to(jnp.asarray(xs[i], dtype), shape) for i in idx]
     return _vec(n, idx, *arrays)
 
