@@ -61,7 +61,7 @@ class Plant:
         """C(q, q̇) q̇ + G(q), shape (n,) (``bias_fn(p, q, q̇)`` when the plant gives one)."""
         if self.bias_fn is not None:
             return self.bias_fn(p, q, qd)
-        return matvec(self.coriolis(p, q, qd), qd) + self.gravity(p, q)
+        return matrix_bias(self.coriolis, self.gravity)(p, q, qd)
 
     def acceleration(self, p, q, qd, u):
         """q̈ = M(q)⁻¹ (u − C q̇ − G − f(q̇)), shape (n,); u includes any external torque.
@@ -73,6 +73,15 @@ class Plant:
         if self.mass_diagonal is not None:  # M(q) is diagonal: q̈ = rhs / diag M, elementwise
             return rhs / self.mass_diagonal(p, q)
         return solve_spd(self.mass_matrix(p, q), rhs)
+
+
+def matrix_bias(coriolis: Callable, gravity: Callable) -> Callable:
+    """(p, q, q̇) ↦ C(q, q̇) q̇ + G(q), shape (n,), from the matrix C (the default ``Plant.bias``)."""
+
+    def bias(p, q, qd):
+        return matvec(coriolis(p, q, qd), qd) + gravity(p, q)
+
+    return bias
 
 
 def with_derivatives_of(value_fn: Callable, derivative_fn: Callable) -> Callable:

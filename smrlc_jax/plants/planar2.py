@@ -16,7 +16,7 @@ from smrlc_jax.plants.base import (
     Plant,
     lagrangian_plant,
     mat,
-    matvec,
+    matrix_bias,
     vec,
     viscous_coulomb,
     with_derivatives_of,
@@ -77,10 +77,6 @@ def bias_closed_form(p: Planar2Params, q, qd):
     return vec([h * qd[1] * (2 * qd[0] + qd[1]), -h * qd[0] ** 2]) + gravity(p, q)
 
 
-def _bias_matrix_form(p: Planar2Params, q, qd):
-    return matvec(coriolis(p, q, qd), qd) + gravity(p, q)
-
-
 def potential(p: Planar2Params, q):
     """U(q) = g (m1 lc1 sin q1 + m2 (l1 sin q1 + lc2 sin(q1+q2))) (J)."""
     lc1, lc2, _, _ = _inertias(p)
@@ -132,7 +128,7 @@ _COMMON = dict(
     inverse_kinematics=inverse_kinematics,
 )
 
-bias = with_derivatives_of(_bias_matrix_form, bias_closed_form)
+bias = with_derivatives_of(matrix_bias(coriolis, gravity), bias_closed_form)
 """C(q, q̇) q̇ + G(q) (N·m): values of the matrix form, derivatives of the closed form."""
 
 PLANAR2 = Plant(name="planar2", coriolis=coriolis, gravity=gravity, bias_fn=bias, **_COMMON)

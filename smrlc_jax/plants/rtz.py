@@ -18,7 +18,7 @@ from smrlc_jax.plants.base import (
     Plant,
     lagrangian_plant,
     mat,
-    matvec,
+    matrix_bias,
     vec,
     viscous_coulomb,
     with_derivatives_of,
@@ -88,11 +88,7 @@ def bias_closed_form(p: RTZParams, q, qd):
     return vec([2.0 * (m34R * R_d) * th_d, -((m34R * th_d) * th_d), p.M4 * p.g + 0.0 * m34R])
 
 
-def _bias_matrix_form(p: RTZParams, q, qd):
-    return matvec(coriolis(p, q, qd), qd) + gravity(p, q)
-
-
-bias = with_derivatives_of(_bias_matrix_form, bias_closed_form)
+bias = with_derivatives_of(matrix_bias(coriolis, gravity), bias_closed_form)
 """C(q, q̇) q̇ + G(q) (N·m, N, N): values of the matrix form, derivatives of the closed form."""
 
 
