@@ -150,6 +150,34 @@ def test_solve_spd_matches_numpy():
         )
 
 
+def test_solve_spd_derivatives_match_linalg_solve():
+    """solve_spd's own derivative rule (ẋ = A⁻¹(ḃ − Ȧx)) equals jnp.linalg.solve's in reverse
+    and forward mode, float64."""
+    rng = np.random.default_rng(6)
+    n = 3
+    M = rng.normal(size=(n, n))
+    A = jnp.asarray(M @ M.T + n * np.eye(n))
+    b = jnp.asarray(rng.normal(size=n))
+    w = jnp.asarray(rng.normal(size=n))
+    with jax.enable_x64(True):
+        A64, b64, w64 = (jnp.asarray(np.asarray(x), jnp.float64) for x in (A, b, w))
+
+        def ours(A, b):
+            return w64 @ solve_spd((A + A.T) / 2, b)
+
+        def ref(A, b):
+            return w64 @ jnp.linalg.solve((A + A.T) / 2, b)
+
+        for g1, g2 in zip(
+            jax.grad(ours, (0, 1))(A64, b64), jax.grad(ref, (0, 1))(A64, b64), strict=True
+        ):
+            np.testing.assert_allclose(g1, g2, rtol=1e-10, atol=1e-12)
+        t = (jnp.ones_like(A64), jnp.arange(1.0, n + 1.0))
+        np.testing.assert_allclose(
+            jax.jvp(ours, (A64, b64), t)[1], jax.jvp(ref, (A64, b64), t)[1], rtol=1e-10
+        )
+
+
 def test_integrators_converge_to_each_other():
     """Semi-implicit Euler is first order, RK4 fourth: with fine substeps both approach RK4-coarse."""
     p = PLANAR2.default_params()._replace(b=jnp.zeros(2), Fc=jnp.zeros(2))

@@ -187,11 +187,14 @@ def _unrolled_sum_jvp(axis, primals, tangents):
     return _unrolled_sum(axis, *primals), jnp.sum(tangents[0], axis=axis)
 
 
+@jax.custom_jvp
 def solve_spd(A, b):
     """x = A⁻¹ b for a small symmetric positive definite A (n, n), by an unrolled Cholesky.
 
     Elementwise operations only, so XLA fuses them into the step (a LAPACK call per substep
-    costs more than the whole step for n ≤ 8).
+    costs more than the whole step for n ≤ 8). Derivative: ẋ = A⁻¹(ḃ − Ȧx), the same solve
+    again, whose reverse mode is cheaper than that of the factorisation's unrolled entries
+    (planar2 tuning-loss gradient, batch 64: 0.72 s against 0.90 s; benchmarks/RESULTS.md).
     """
     n = A.shape[-1]
     L = [[None] * n for _ in range(n)]
@@ -207,6 +210,14 @@ def solve_spd(A, b):
     for i in reversed(range(n)):
         x[i] = (y[i] - sum(L[k][i] * x[k] for k in range(i + 1, n))) / L[i][i]
     return vec(x)
+
+
+@solve_spd.defjvp
+def _solve_spd_jvp(primals, tangents):
+    A, b = primals
+    dA, db = tangents
+    x = solve_spd(A, b)
+    return x, solve_spd(A, db - matvec(dA, x))
 
 
 def christoffel_coriolis(mass_matrix: Callable) -> Callable:
