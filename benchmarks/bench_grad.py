@@ -11,8 +11,9 @@ surrogate at δ = 0.01 (the training law when the user's law is sgn), a Monte-Ca
 friction samples, free Λ, Γ, K, Q, K_L. Each variant is a value of ``Experiment.remat``:
 ``default`` (``remat=True`` = ``sim.default_remat(plant)``, what ``tune`` uses),
 ``period+block`` (what ``remat=True`` meant for MJX and planar2 before), ``block+acceleration``,
-any other levels joined by '+', and ``none`` (``remat=False``: every step's
-residuals stored; ``--no-remat`` adds it). A suffix sets how the batch is vmapped: ``@vmap`` one
+any other levels joined by '+', ``none`` (``remat=False``: every step's
+residuals stored; ``--no-remat`` adds it), and ``forward`` (forward mode,
+``smrlc_jax.derivatives.value_and_grad_forward``: one tangent per gain entry, nothing stored). A suffix sets how the batch is vmapped: ``@vmap`` one
 vmap over all samples, ``@g64`` groups of 64 one after another; none: what ``tune`` uses
 (``tune.gradient_group()``: groups of 8 on the CPU, one vmap on accelerators).
 
@@ -46,7 +47,12 @@ DEFAULT_VARIANTS = ("default", "period+block", "block+acceleration")
 
 def _remat(variant: str):
     v = variant.partition("@")[0]
-    return {"none": False, "default": True}.get(v, v)
+    return {"none": False, "default": True, "forward": False}.get(v, v)
+
+
+def _mode(variant: str) -> str:
+    """'forward' (forward-mode over the 15 gain entries, nothing checkpointed) or 'reverse'."""
+    return "forward" if variant.partition("@")[0] == "forward" else "reverse"
 
 
 def _group(variant: str):
@@ -62,7 +68,7 @@ def _group(variant: str):
 def _label(res: dict) -> str:
     v = res["variant"].partition("@")[0]
     levels = "+".join(res["remat_levels"])
-    label = {"default": f"True = {levels}", "none": "False"}.get(v, v)
+    label = {"default": f"True = {levels}", "none": "False", "forward": "forward mode"}.get(v, v)
     return label + f" (group {res.get('group') or 'all'})"
 
 
@@ -123,7 +129,7 @@ def _child(
     import jax
     import numpy as np
 
-    from smrlc_jax import sim
+    from smrlc_jax import derivatives, sim
 
     problem = _problem(batch, periods, loop)
     theta = problem.theta0()
@@ -132,6 +138,7 @@ def _child(
         "mode": mode,
         "variant": variant,
         "remat": _remat(variant),
+        "gradient_mode": _mode(variant),
         "group": _group(variant),
         "remat_levels": [x for x in sim.REMAT_LEVELS if x in run.remat_levels],
         "batch": batch,
@@ -154,7 +161,7 @@ def _child(
         out.update(forward_s=times, loss=float(fwd(theta)), peak_rss_bytes=_rss())
         return out
     t0 = time.perf_counter()
-    grad = jax.jit(jax.value_and_grad(loss)).lower(theta).compile()
+    grad = jax.jit(derivatives.value_and_grad(loss, _mode(variant))).lower(theta).compile()
     out["grad_compile_s"] = time.perf_counter() - t0
     out["grad_xla_temp_bytes"] = _xla_temp(grad)
     out["peak_rss_after_compile_bytes"] = _rss()

@@ -45,8 +45,8 @@ OUTPUTS = (
 
 TABLES = {
     "tune": {
-        "experiment", "name", "loss", "steps", "train_periods", "gains", "simulated", "bound",
-        "mix", "batch", "surrogate", "optimizer", "baseline",
+        "experiment", "name", "loss", "steps", "train_periods", "gradient", "gains", "simulated",
+        "bound", "mix", "batch", "surrogate", "optimizer", "baseline",
     },
     "tune.gains": {"free", "transform", "box"},
     "tune.simulated": {
@@ -106,6 +106,7 @@ class Setup:
     optimizer: object  # tune.OptimizerSpec
     steps: int
     train_periods: int | None
+    gradient: str  # tune.GRADIENT_MODES
     spec: object  # MonteCarloSpec | None
     n_train: int
     n_heldout: int
@@ -186,6 +187,7 @@ def setup_from_dict(raw: dict, *, base_dir, name: str, steps=None, path=None) ->
     if not isinstance(run_name, str) or not run_name or "/" in run_name:
         raise ConfigError(f"[tune].name = {run_name!r} must be a non-empty name without '/'")
     kind = _choice("[tune].loss", t.get("loss", "simulated"), tune.LOSS_KINDS)
+    gradient = _choice("[tune].gradient", t.get("gradient", "auto"), tune.GRADIENT_MODES)
     n_steps = steps if steps is not None else t.get("steps", 50)
     if isinstance(n_steps, bool) or not isinstance(n_steps, int):
         raise ConfigError(f"[tune].steps = {n_steps!r} must be a whole number ≥ 1")
@@ -376,6 +378,7 @@ def setup_from_dict(raw: dict, *, base_dir, name: str, steps=None, path=None) ->
         optimizer=opt,
         steps=n_steps,
         train_periods=train_periods,
+        gradient=gradient,
         spec=spec,
         n_train=n_train,
         n_heldout=n_held,
@@ -428,6 +431,7 @@ def build(setup: Setup):
         batch=batch,
         batch_experiment=bexp,
         train_periods=setup.train_periods,
+        gradient=setup.gradient,
     )
     return problem, held
 
@@ -541,9 +545,7 @@ def _cost_multiple(problem, theta, delta, repeats: int = 3) -> tuple[float, floa
     from smrlc_jax import tune
 
     fwd = lambda: jax.block_until_ready(tune.objective(problem, theta, delta)[0])
-    grad = lambda: jax.block_until_ready(
-        jax.value_and_grad(lambda th: tune.objective(problem, th, delta)[0])(theta)
-    )
+    grad = lambda: jax.block_until_ready(tune.value_and_grad(problem, delta)(theta))
     fwd(), grad()
     tf, tg = [], []
     for _ in range(repeats):
@@ -730,6 +732,7 @@ def run(args) -> int:
             "forward_median_interleaved": t_fwd,
         },
         "gradient_cost_multiple": multiple,
+        "gradient_mode": problem.gradient_mode,
         "baseline": baseline,
         "provenance": provenance(config=setup.cfg.resolved, seed=setup.seed),
     }

@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from smrlc_jax import theorem
+from smrlc_jax import derivatives, theorem
 from smrlc_jax.compile_options import ExperimentJit
 from smrlc_jax.disturbance import (
     Disturbance,
@@ -291,6 +291,18 @@ class Observation(NamedTuple):
 # one group of 64; batch 256 4.83 s against 5.10 s in groups of 64). Accelerators want the whole
 # batch at once. benchmarks/RESULTS.md, "Gradient".
 GRADIENT_GROUP_CPU = 8
+
+
+GRADIENT_MODES = ("auto",) + derivatives.MODES
+
+
+def gradient_mode(requested: str = "auto", backend: str | None = None) -> str:
+    """The derivative mode that ``requested`` means on ``backend`` (default JAX's): 'reverse'
+    or 'forward' as given; 'auto': reverse everywhere (benchmarks/RESULTS.md, "Gradient": on
+    the 2-core CPU forward mode over the 15 gain entries costs 17-19× the forward against 5-6×)."""
+    if requested not in GRADIENT_MODES:
+        raise ValueError(f"gradient = {requested!r}; allowed: {list(GRADIENT_MODES)}")
+    return "reverse" if requested == "auto" else requested
 
 
 def gradient_group(backend: str | None = None) -> int | None:
@@ -664,9 +676,11 @@ class Problem:
     batch: SampleBatch
     batch_experiment: Experiment  # ``experiment`` on the batch's plant (e.g. Stribeck-wrapped)
     train_periods: int | None = None
+    gradient: str = "auto"  # derivative mode, one of GRADIENT_MODES (``gradient_mode``)
 
     def __post_init__(self):
         exp = self.experiment
+        gradient_mode(self.gradient)
         if self.train_periods is not None and not 1 <= self.train_periods:
             raise ValueError(f"train_periods = {self.train_periods} must be ≥ 1")
         if "delta" in self.param.free and self.surrogate.active(exp.reaching):
@@ -687,10 +701,16 @@ class Problem:
         return self.loss.uses_simulation and self.surrogate.active(self.experiment.reaching)
 
     @property
+    def gradient_mode(self) -> str:
+        """'reverse' or 'forward': what ``gradient`` means on this backend."""
+        return gradient_mode(self.gradient)
+
+    @property
     def train_exp(self) -> Experiment:
-        """The experiment the gradient runs: remat on, the surrogate law, train_periods."""
+        """The experiment the gradient runs: remat on in reverse mode (forward mode stores
+        nothing, so it has nothing to recompute), the surrogate law, train_periods."""
         e = self.batch_experiment
-        kw = {"remat": True}
+        kw = {"remat": self.gradient_mode == "reverse"}
         if self.train_periods is not None:
             kw["periods"] = self.train_periods
         if self.uses_surrogate:
@@ -752,6 +772,17 @@ def objective(problem: Problem, theta: dict, delta=None):
         group=gradient_group(),
     )
     return value, aux
+
+
+def value_and_grad(problem: Problem, delta=None, has_aux: bool = False):
+    """θ ↦ (loss, ∂loss/∂θ) of ``objective`` (``((loss, aux), grad)`` with ``has_aux``), in the
+    problem's derivative mode (``Problem.gradient_mode``)."""
+
+    def f(th):
+        value, aux = objective(problem, th, delta)
+        return (value, aux) if has_aux else value
+
+    return derivatives.value_and_grad(f, problem.gradient_mode, has_aux=has_aux)
 
 
 class Evaluation(NamedTuple):
@@ -1024,9 +1055,7 @@ def tune(
 
     def vg(theta, k):
         delta = sur.delta(k, steps) if active else None
-        (loss, aux), grad = jax.value_and_grad(
-            lambda th: objective(problem, th, delta), has_aux=True
-        )(theta)
+        (loss, aux), grad = value_and_grad(problem, delta, has_aux=True)(theta)
         if delta is not None:
             aux = {**aux, "delta_train": delta}
         return loss, aux, grad

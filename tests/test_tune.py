@@ -150,6 +150,59 @@ def test_gradient_matches_central_differences(name):
     np.testing.assert_allclose(analytic, fd, rtol=GRAD_FD_RTOL_F64)
 
 
+FORWARD_RTOL_F64 = 1e-9  # forward- against reverse-mode gradient, float64 (rounding only)
+
+
+def test_forward_mode_helper_equals_value_and_grad():
+    """derivatives.value_and_grad_forward on a pytree with aux: jax.value_and_grad's value,
+    aux and gradient (structure, dtype), float64; a non-scalar loss and an unknown mode fail."""
+    from smrlc_jax import derivatives
+
+    def f(p, c):
+        y = jnp.sin(p["a"]) @ p["b"] + c * jnp.sum(p["a"] ** 3)
+        return y, {"y2": y * y}
+
+    with jax.enable_x64(True):
+        p = {"a": jnp.array([0.3, -1.2]), "b": jnp.array([[1.0, 2.0, 0.5], [0.1, -0.4, 3.0]])}
+        (v1, a1), g1 = jax.value_and_grad(
+            lambda q: (jnp.sum(f(q, 2.0)[0]), f(q, 2.0)[1]), has_aux=True
+        )(p)
+        (v2, a2), g2 = derivatives.value_and_grad(
+            lambda q: (jnp.sum(f(q, 2.0)[0]), f(q, 2.0)[1]), "forward", has_aux=True
+        )(p)
+        np.testing.assert_allclose(float(v2), float(v1), rtol=1e-15)
+        np.testing.assert_allclose(np.asarray(a2["y2"]), np.asarray(a1["y2"]), rtol=1e-15)
+        for k in p:
+            assert g2[k].shape == p[k].shape and g2[k].dtype == p[k].dtype
+            np.testing.assert_allclose(np.asarray(g2[k]), np.asarray(g1[k]), rtol=1e-13)
+        with pytest.raises(TypeError, match="scalar"):
+            derivatives.value_and_grad_forward(lambda q: f(q, 1.0)[0])(p)
+    with pytest.raises(ValueError, match="allowed"):
+        derivatives.value_and_grad(lambda x: x, "backward")
+    with pytest.raises(ValueError, match="allowed"):
+        tune.gradient_mode("backward")
+    assert tune.gradient_mode("auto", "cpu") == "reverse"
+
+
+@pytest.mark.parametrize("name", ["simulated_cvar_max", "mix"])
+def test_forward_mode_gradient_equals_reverse_mode(name):
+    """The tuning objective's gradient in forward mode (Problem.gradient = 'forward': nothing
+    checkpointed) equals reverse mode's (remat on) in float64."""
+    with jax.enable_x64(True):
+        rev = _small_problem(LOSSES[name], dtype="float64")
+        fwd = dataclasses.replace(rev, gradient="forward")
+        assert rev.train_exp.remat is True and fwd.train_exp.remat is False
+        theta = rev.theta0()
+        v1, g1 = tune.value_and_grad(rev)(theta)
+        v2, g2 = tune.value_and_grad(fwd)(theta)
+    np.testing.assert_allclose(float(v2), float(v1), rtol=1e-12)
+    for k in g1:
+        assert np.all(np.abs(np.asarray(g1[k])) > 0), k
+        np.testing.assert_allclose(
+            np.asarray(g2[k]), np.asarray(g1[k]), rtol=FORWARD_RTOL_F64, err_msg=k
+        )
+
+
 def test_grouped_observation_and_gradient_equal_one_vmap(monkeypatch):
     """observe in groups (lax.map over vmapped groups, last group padded) gives one vmap's
     per-sample results to float32 rounding (XLA vectorises a vmap of 2 and of 5 differently:
