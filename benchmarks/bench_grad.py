@@ -2,7 +2,7 @@
 
     python -m benchmarks.bench_grad [--batch 64] [--periods 10] [--repeats 5]
         [--variants default,period+block,block+acceleration] [--periods-list 2,5,10,20]
-        [--no-remat] [--none-max-periods 5] [--loop auto|rolled|unrolled]
+        [--no-remat] [--none-max-periods 5] [--loop auto|rolled|unrolled] [--split]
         [--out benchmarks/results/bench_grad.json]
 
 The loss is what ``tune`` differentiates (``tune.loss_of_gains`` on ``Problem.train_exp``):
@@ -24,7 +24,9 @@ forward (best over best; and over the best forward of all, one vmap over the bat
 separate forward-only child), XLA's estimate of the gradient program's temporary memory
 (``compiled.memory_analysis()``) and the process's peak resident memory (``ru_maxrss``: it
 includes the interpreter, JAX and both compiled programs; a forward-only child gives the
-baseline). ``--periods-list`` adds a table of memory against the number of periods (one
+baseline). ``--split`` also times the two halves of a reverse-mode gradient apart: ``jax.vjp``'s
+forward (the primal, storing what the pullback needs) and the pullback (recomputation under the
+checkpoints, then the transposed program). ``--periods-list`` adds a table of memory against the number of periods (one
 gradient run per point). Results: printed, and written as JSON.
 """
 
@@ -124,7 +126,13 @@ def _rss() -> int:
 
 
 def _child(
-    mode: str, variant: str, batch: int, periods: int, repeats: int, loop: str = "auto"
+    mode: str,
+    variant: str,
+    batch: int,
+    periods: int,
+    repeats: int,
+    loop: str = "auto",
+    split: bool = False,
 ) -> dict:
     import jax
     import numpy as np
@@ -168,7 +176,13 @@ def _child(
     value, g = grad(theta)  # warm-up (and the values)
     out["loss"] = float(value)
     out["grad_K"] = np.asarray(g["K"]).tolist()
-    f_times, g_times = [], []
+    split = split and _mode(variant) == "reverse" and mode == "grad"
+    if split:  # the reverse pass in its two halves: jax.vjp's forward, then the pullback
+        lin = jax.jit(lambda th: jax.vjp(loss, th)).lower(theta).compile()
+        value, pullback = lin(theta)
+        bwd = jax.jit(lambda f, ct: f(ct)).lower(pullback, jax.numpy.ones_like(value)).compile()
+        jax.block_until_ready(bwd(pullback, jax.numpy.ones_like(value)))
+    f_times, g_times, l_times, b_times = [], [], [], []
     for _ in range(repeats if mode == "grad" else 1):
         if mode == "grad":
             t = time.perf_counter()
@@ -177,14 +191,25 @@ def _child(
         t = time.perf_counter()
         jax.block_until_ready(grad(theta))
         g_times.append(time.perf_counter() - t)
+        if split:
+            t = time.perf_counter()
+            value, pullback = jax.block_until_ready(lin(theta))
+            l_times.append(time.perf_counter() - t)
+            ct = jax.numpy.ones_like(value)
+            t = time.perf_counter()
+            jax.block_until_ready(bwd(pullback, ct))
+            b_times.append(time.perf_counter() - t)
+            del pullback
     out.update(forward_s=f_times, grad_s=g_times, peak_rss_bytes=_rss())
+    if split:
+        out.update(linearize_s=l_times, pullback_s=b_times)
     return out
 
 
-def _spawn(mode, variant, batch, periods, repeats, loop="auto") -> dict:
+def _spawn(mode, variant, batch, periods, repeats, loop="auto", split=False) -> dict:
     cmd = [sys.executable, "-m", "benchmarks.bench_grad", "--child", mode, "--variant", variant]
     cmd += ["--batch", str(batch), "--periods", str(periods), "--repeats", str(repeats)]
-    cmd += ["--loop", loop]
+    cmd += ["--loop", loop] + (["--split"] if split else [])
     t = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=os.environ)
     if proc.returncode != 0:
@@ -233,12 +258,19 @@ def main(argv=None) -> int:
         default="auto",
         help="Experiment.loop for forward and gradient (auto: rolled on the CPU, unrolled on GPU)",
     )
+    ap.add_argument(
+        "--split",
+        action="store_true",
+        help="also time the reverse pass's halves: jax.vjp's forward (linearize) and the pullback",
+    )
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_grad.json"))
     ap.add_argument("--child", choices=["forward", "grad", "memory"], help=argparse.SUPPRESS)
     ap.add_argument("--variant", default="default", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
-        res = _child(args.child, args.variant, args.batch, args.periods, args.repeats, args.loop)
+        res = _child(
+            args.child, args.variant, args.batch, args.periods, args.repeats, args.loop, args.split
+        )
         print(json.dumps(res))
         return 0
     variants = [v for v in args.variants.split(",") if v]
@@ -267,7 +299,7 @@ def main(argv=None) -> int:
         f"{'XLA temp MiB':>12s} {'RSS compiled':>12s} {'peak RSS MiB':>12s} {'compile s':>9s}"
     )
     for v in variants:
-        r = _spawn("grad", v, args.batch, args.periods, args.repeats, args.loop)
+        r = _spawn("grad", v, args.batch, args.periods, args.repeats, args.loop, args.split)
         f, g = min(r["forward_s"]), min(r["grad_s"])
         med = (
             sorted(r["grad_s"])[len(r["grad_s"]) // 2]
@@ -283,6 +315,14 @@ def main(argv=None) -> int:
             f"{_mib(r['peak_rss_bytes']):>12s} {r['grad_compile_s']:9.1f}",
             flush=True,
         )
+        if "linearize_s" in r:
+            r["linearize_over_forward"] = min(r["linearize_s"]) / f
+            r["pullback_over_forward"] = min(r["pullback_s"]) / f
+            print(
+                f"{'':36s} split: jax.vjp forward {r['linearize_over_forward']:.2f}× the forward, "
+                f"pullback {r['pullback_over_forward']:.2f}×",
+                flush=True,
+            )
     memory = []
     plist = [int(p) for p in args.periods_list.split(",") if p]
     if plist:
