@@ -74,11 +74,14 @@ def _label(res: dict) -> str:
     return label + f" (group {res.get('group') or 'all'})"
 
 
+EXPERIMENT: str | None = None  # --experiment: an experiment TOML instead of the default circle
+
+
 def _problem(batch: int, periods: int, loop: str = "auto"):
     from smrlc_jax import config, tune
     from smrlc_jax.disturbance import spec_from_dict
 
-    cfg = config.load(None, experiment={"periods": periods})
+    cfg = config.load(EXPERIMENT, experiment={"periods": periods})
     exp = dataclasses.replace(cfg.experiment, loop=loop)
     spec = spec_from_dict(
         {"plant": {"b": {"dist": "lognormal", "median": 1.0, "sigma": 0.1}}},
@@ -210,6 +213,7 @@ def _spawn(mode, variant, batch, periods, repeats, loop="auto", split=False) -> 
     cmd = [sys.executable, "-m", "benchmarks.bench_grad", "--child", mode, "--variant", variant]
     cmd += ["--batch", str(batch), "--periods", str(periods), "--repeats", str(repeats)]
     cmd += ["--loop", loop] + (["--split"] if split else [])
+    cmd += ["--experiment", EXPERIMENT] if EXPERIMENT else []
     t = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=os.environ)
     if proc.returncode != 0:
@@ -263,10 +267,17 @@ def main(argv=None) -> int:
         action="store_true",
         help="also time the reverse pass's halves: jax.vjp's forward (linearize) and the pullback",
     )
+    ap.add_argument(
+        "--experiment",
+        help="experiment TOML (e.g. data/experiments/rtz_circle_mjx.toml; default: the "
+        "embedded default circle); its plant needs a friction parameter b",
+    )
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_grad.json"))
     ap.add_argument("--child", choices=["forward", "grad", "memory"], help=argparse.SUPPRESS)
     ap.add_argument("--variant", default="default", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    global EXPERIMENT
+    EXPERIMENT = str(Path(args.experiment).resolve()) if args.experiment else None
     if args.child:
         res = _child(
             args.child, args.variant, args.batch, args.periods, args.repeats, args.loop, args.split
@@ -284,7 +295,7 @@ def main(argv=None) -> int:
     f_best = min(base["forward_s"])
     S = base["steps_per_period"]
     print(
-        f"value_and_grad of the tuning loss: batch {args.batch}, {args.periods} periods × {S} "
+        f"value_and_grad of the tuning loss ({args.experiment or 'default circle'}): batch {args.batch}, {args.periods} periods × {S} "
         f"steps, {base['dtype']}, reaching {base['reaching']}, loop {base['loop']}; "
         f"jax {jax.__version__}, {jax.devices()[0].platform} ({_cpu_model()}, "
         f"{os.cpu_count()} cores), load average {load0:.1f}\n"
@@ -354,6 +365,7 @@ def main(argv=None) -> int:
     result = {
         "benchmark": "value-and-gradient of the tuning loss (tune.loss_of_gains), default circle",
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "experiment": args.experiment,
         "forward_only": base,
         "variants": rows,
         "memory_vs_periods": memory,
