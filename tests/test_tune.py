@@ -195,6 +195,13 @@ def test_forward_mode_gradient_equals_reverse_mode(name):
         theta = rev.theta0()
         v1, g1 = tune.value_and_grad(rev)(theta)
         v2, g2 = tune.value_and_grad(fwd)(theta)
+        if name == "mix":  # tune's loop takes the forward-mode gradient
+            res = tune.tune(fwd, tune.OptimizerSpec(), steps=2, select_every=None)
+            first = res.history[0]
+            norm = math.sqrt(sum(float(jnp.sum(g * g)) for g in g2.values()))
+            np.testing.assert_allclose(first["loss"], float(v2), rtol=1e-12)
+            np.testing.assert_allclose(first["grad_norm"], norm, rtol=1e-12)
+            assert res.history[1]["accepted"] and res.history[1]["loss"] != first["loss"]
     np.testing.assert_allclose(float(v2), float(v1), rtol=1e-12)
     for k in g1:
         assert np.all(np.abs(np.asarray(g1[k])) > 0), k
