@@ -14,7 +14,8 @@ optionally fewer periods (``train_periods``), and, when the user's law
 is the exact ``sign``, the boundary-layer law s/(|s| + δ_t) (Eq. 36) in its place, with δ_t
 following the surrogate's width schedule (``Surrogate``). jnp.sign has a zero derivative almost
 everywhere, so the gradient of the sign-law loss is no guide; the gradient reported is the exact
-reverse-mode derivative of the *surrogate* loss at the current width δ_t (the plant's own
+derivative of the *surrogate* loss at the current width δ_t (reverse mode, or forward mode:
+``Problem.gradient``, ``gradient_mode``) (the plant's own
 friction uses tanh, so the closed loop is differentiable). When the user's law is ``boundary``
 the training law is the user's law and the gradient is of the loss that is reported. L_bound is
 the theorem's ``sound`` ultimate bound (``theorem.bound``), differentiated as that module says:
@@ -89,6 +90,11 @@ class Parametrization:
     transform: str
     reference: tuple[tuple[float, ...], ...]  # per free gain, (n,) g_ref
     boxes: tuple[tuple[tuple[float, ...], tuple[float, ...]] | None, ...]  # per free gain
+
+    @property
+    def size(self) -> int:
+        """The number of entries of θ (free gains × joints)."""
+        return sum(len(r) for r in self.reference)
 
     def _one(self, i: int, theta):
         ref = jnp.asarray(self.reference[i], theta.dtype)
@@ -294,15 +300,29 @@ GRADIENT_GROUP_CPU = 8
 
 
 GRADIENT_MODES = ("auto",) + derivatives.MODES
+# 'auto' takes forward mode on accelerators up to this many free gain entries. Tuning-loss
+# gradient, 10 periods, batch 4096 (benchmarks/RESULTS.md, "Gradient"): forward mode over the
+# 15 entries 6.5× its forward on an H200 (5.35 s against 0.83 s); reverse mode 26× its forward
+# on an H100 (23.5 s against the same 0.83 s), measured before the derivative rules of
+# plants/base.py and not since. Forward mode's cost grows with the entries, reverse mode's does
+# not. On the CPU reverse mode wins (5.5-6× against 16.8× for 15 entries).
+FORWARD_MODE_MAX_ENTRIES = 32
 
 
-def gradient_mode(requested: str = "auto", backend: str | None = None) -> str:
-    """The derivative mode that ``requested`` means on ``backend`` (default JAX's): 'reverse'
-    or 'forward' as given; 'auto': reverse everywhere (benchmarks/RESULTS.md, "Gradient": on
-    the 2-core CPU forward mode over the 15 gain entries costs 17-19× the forward against 5-6×)."""
+def gradient_mode(
+    requested: str = "auto", backend: str | None = None, n_entries: int | None = None
+) -> str:
+    """The derivative mode that ``requested`` means on ``backend`` (default JAX's) for
+    ``n_entries`` free gain entries: 'reverse' or 'forward' as given; 'auto': reverse on the
+    CPU, forward elsewhere while n_entries ≤ FORWARD_MODE_MAX_ENTRIES (or unknown)."""
     if requested not in GRADIENT_MODES:
         raise ValueError(f"gradient = {requested!r}; allowed: {list(GRADIENT_MODES)}")
-    return "reverse" if requested == "auto" else requested
+    if requested != "auto":
+        return requested
+    if (backend or jax.default_backend()) == "cpu":
+        return "reverse"
+    few = n_entries is None or n_entries <= FORWARD_MODE_MAX_ENTRIES
+    return "forward" if few else "reverse"
 
 
 def gradient_group(backend: str | None = None) -> int | None:
@@ -702,8 +722,8 @@ class Problem:
 
     @property
     def gradient_mode(self) -> str:
-        """'reverse' or 'forward': what ``gradient`` means on this backend."""
-        return gradient_mode(self.gradient)
+        """'reverse' or 'forward': what ``gradient`` means on this backend for these gains."""
+        return gradient_mode(self.gradient, None, self.param.size)
 
     @property
     def train_exp(self) -> Experiment:

@@ -181,7 +181,11 @@ def test_forward_mode_helper_equals_value_and_grad():
         derivatives.value_and_grad(lambda x: x, "backward")
     with pytest.raises(ValueError, match="allowed"):
         tune.gradient_mode("backward")
-    assert tune.gradient_mode("auto", "cpu") == "reverse"
+    assert tune.gradient_mode("auto", "cpu", 15) == "reverse"
+    assert tune.gradient_mode("auto", "gpu", 15) == "forward"
+    assert tune.gradient_mode("auto", "gpu", tune.FORWARD_MODE_MAX_ENTRIES + 1) == "reverse"
+    assert tune.gradient_mode("reverse", "gpu", 15) == "reverse"
+    assert tune.gradient_mode("forward", "cpu", 99) == "forward"
 
 
 @pytest.mark.parametrize("name", ["simulated_cvar_max", "mix"])
@@ -191,6 +195,7 @@ def test_forward_mode_gradient_equals_reverse_mode(name):
     with jax.enable_x64(True):
         rev = _small_problem(LOSSES[name], dtype="float64")
         fwd = dataclasses.replace(rev, gradient="forward")
+        assert rev.param.size == 18 and rev.gradient_mode == "reverse"  # auto on the CPU
         assert rev.train_exp.remat is True and fwd.train_exp.remat is False
         theta = rev.theta0()
         v1, g1 = tune.value_and_grad(rev)(theta)
