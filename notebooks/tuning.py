@@ -29,8 +29,9 @@
 #
 # **What the gradient is of.** sgn(s) has a zero derivative almost everywhere, so the training
 # simulation uses the boundary layer s/(|s| + δ_t) (Eq. 36) in its place, with δ_t annealed
-# from 0.1 to 1e-4; the gradient is the exact reverse-mode derivative of that surrogate loss
-# (every block of learning steps is rematerialised, `jax.checkpoint`, to bound the memory).
+# from 0.1 to 1e-4; the gradient is the exact derivative of that surrogate loss (on the CPU
+# in reverse mode, with periods and learning steps rematerialised, `jax.checkpoint`, to bound
+# the memory; on a GPU in forward mode, `[tune].gradient`).
 # The bound's gradient is taken at the grid-optimal (c, σ_S) held fixed (envelope theorem).
 # All numbers quoted below are evaluated again with sgn.
 #
