@@ -151,6 +151,10 @@ def test_gradient_matches_central_differences(name):
 
 
 FORWARD_RTOL_F64 = 1e-9  # forward- against reverse-mode gradient, float64 (rounding only)
+COMPILES: list = []  # XLA backend compilations, as JAX reports them
+jax.monitoring.register_event_duration_secs_listener(
+    lambda event, _secs, **kw: COMPILES.append(event) if "backend_compile" in event else None
+)
 
 
 def test_forward_mode_helper_equals_value_and_grad():
@@ -200,6 +204,14 @@ def test_forward_mode_gradient_equals_reverse_mode(name):
         theta = rev.theta0()
         v1, g1 = tune.value_and_grad(rev)(theta)
         v2, g2 = tune.value_and_grad(fwd)(theta)
+        if name == "mix":  # no recompilation for new θ or δ, in either mode
+            theta2 = {k: v + 0.1 for k, v in theta.items()}
+            before = len(COMPILES)
+            for prob in (rev, fwd):
+                tune.value_and_grad(prob)(theta2)
+                tune.value_and_grad(prob, 0.03)(theta)
+                tune.value_and_grad(prob, 0.01)(theta2)
+            assert len(COMPILES) == before, COMPILES[before:]
         if name == "mix":  # tune's loop takes the forward-mode gradient
             res = tune.tune(fwd, tune.OptimizerSpec(), steps=2, select_every=None)
             first = res.history[0]
