@@ -9,8 +9,8 @@
 #   mjx    the MJX plant against the analytic plant (needs mujoco + mujoco-mjx: carry the wheels
 #          in WHEELS=dir, installed into /tmp/site)
 #   scale  rollout-steps/s against batch, N and joints
-#   grad   the tuning loss's value-and-gradient against its forward (GRAD_BATCH, GRAD_VARIANTS,
-#          GRAD_LOOP=auto|rolled|unrolled)
+#   grad   the tuning loss's value-and-gradient against its forward (GRAD_BATCH, GRAD_VARIANTS:
+#          default forward mode then reverse mode, GRAD_LOOP=auto|rolled|unrolled)
 #   tests  tests/test_sim.py and tests/test_fused.py on the GPU (TESTS=... to choose)
 # Example: STEPS="fused mjx" WHEELS=results/whl312 bash benchmarks/gpu_run.sh
 set -u
@@ -69,7 +69,7 @@ fi
 if has grad; then
   stamp grad
   timeout "${GRAD_TIMEOUT:-240}" python -m benchmarks.bench_grad --batch "${GRAD_BATCH:-4096}" --periods 10 \
-    --repeats 3 --variants "${GRAD_VARIANTS:-default}" --loop "${GRAD_LOOP:-auto}" --out "$OUT/bench_grad_gpu.json" > "$OUT/bench_grad.log" 2>&1
+    --repeats 3 --variants "${GRAD_VARIANTS:-forward,default}" --loop "${GRAD_LOOP:-auto}" --out "$OUT/bench_grad_gpu.json" > "$OUT/bench_grad.log" 2>&1
   echo "rc=$?"; tail -n 12 "$OUT/bench_grad.log"
 fi
 if has tests; then
