@@ -331,6 +331,21 @@ def gradient_group(backend: str | None = None) -> int | None:
     return GRADIENT_GROUP_CPU if (backend or jax.default_backend()) == "cpu" else None
 
 
+# Samples per vmapped group in forward-only evaluations (``evaluate``, the surrogate's candidate
+# selection, ``random_search``) on the CPU. XLA's CPU code for one vmap of 16 or 32 rollouts is
+# slow: the 2-period circle forward (batch: one vmap / groups of 8, ms) 16: 33.5 / 15.1,
+# 32: 34.4 / 26.2, 64: 52.7 / 51.6, 128: 92.6 / 106, 256: 171 / 207 (benchmarks/RESULTS.md,
+# "Gradient"); so groups of 8 between 9 and 63 samples, one vmap otherwise.
+FORWARD_GROUP_CPU = 8
+
+
+def forward_group(n_samples: int, backend: str | None = None) -> int | None:
+    """Samples per vmapped group for a forward-only ``observe`` of ``n_samples`` on ``backend``
+    (default JAX's): ``FORWARD_GROUP_CPU`` on the CPU for 9-63 samples, else None (one vmap)."""
+    cpu = (backend or jax.default_backend()) == "cpu"
+    return FORWARD_GROUP_CPU if cpu and FORWARD_GROUP_CPU < n_samples < 64 else None
+
+
 @functools.partial(ExperimentJit, static_argnames=("exp", "torque_stats", "group"))
 def observe(
     exp: Experiment,
@@ -824,7 +839,7 @@ def evaluate(problem: Problem, gains: Gains, batch: SampleBatch | None = None, *
     if loss.uses_simulation and loss.simulated.last_periods > exp.periods:
         raise ValueError(f"last_periods = {loss.simulated.last_periods} > {exp.periods} periods")
     stats = loss.uses_simulation and loss.simulated.torque_stats
-    obs = observe(exp, gains, batch, stats)
+    obs = observe(exp, gains, batch, stats, forward_group(batch.size))
     value, aux, _ = loss_of_gains(
         loss, exp, gains, batch, reaching=problem.experiment.reaching, obs=obs
     )
@@ -1107,7 +1122,12 @@ def tune(
         for k in sorted(candidates & set(thetas)):
             gains = problem.param.to_gains(thetas[k], problem.gains)
             value, _, _ = loss_of_gains(
-                problem.loss, exp, gains, problem.batch, reaching=problem.experiment.reaching
+                problem.loss,
+                exp,
+                gains,
+                problem.batch,
+                reaching=problem.experiment.reaching,
+                group=forward_group(problem.batch.size),
             )
             value = float(value)
             by_step[k]["user_law_loss"] = value if math.isfinite(value) else None
@@ -1164,7 +1184,12 @@ def random_search(
             }
         gains = problem.param.to_gains(theta, problem.gains)
         loss, _, _ = loss_of_gains(
-            problem.loss, exp, gains, problem.batch, reaching=problem.experiment.reaching
+            problem.loss,
+            exp,
+            gains,
+            problem.batch,
+            reaching=problem.experiment.reaching,
+            group=forward_group(problem.batch.size),
         )
         loss = float(loss)
         if math.isfinite(loss) and loss < best[0]:

@@ -234,6 +234,10 @@ def test_grouped_observation_and_gradient_equal_one_vmap(monkeypatch):
     for large batches)."""
     assert tune.gradient_group("cpu") == tune.GRADIENT_GROUP_CPU
     assert tune.gradient_group("gpu") is None
+    assert [tune.forward_group(n, "cpu") for n in (8, 9, 32, 63, 64, 512)] == [
+        None, 8, 8, 8, None, None
+    ]  # fmt: skip
+    assert tune.forward_group(32, "gpu") is None
     prob = _small_problem(tune.Loss("simulated"), n=5)
     gains = prob.param.to_gains(prob.theta0(), prob.gains)
     one = tune.observe(prob.train_exp, gains, prob.batch)
