@@ -333,9 +333,9 @@ def gradient_group(backend: str | None = None) -> int | None:
 
 # Samples per vmapped group in forward-only evaluations (``evaluate``, the surrogate's candidate
 # selection, ``random_search``) on the CPU. XLA's CPU code for one vmap of 16 or 32 rollouts is
-# slow: the 2-period circle forward (batch: one vmap / groups of 8, ms) 16: 33.5 / 15.1,
-# 32: 34.4 / 26.2, 64: 52.7 / 51.6, 128: 92.6 / 106, 256: 171 / 207 (benchmarks/RESULTS.md,
-# "Gradient"); so groups of 8 between 9 and 63 samples, one vmap otherwise.
+# slow: the 2-period circle forward (batch: one vmap / groups of 8, ms) 16: 35.1 / 17.6,
+# 32: 36.4 / 31.5, 64: 53.9 / 55.3, 128: 92.4 / 110, 256: 171 / 208 (benchmarks/bench_groups.py,
+# benchmarks/RESULTS.md); so groups of 8 between 9 and 63 samples, one vmap otherwise.
 FORWARD_GROUP_CPU = 8
 
 
