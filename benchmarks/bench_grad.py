@@ -9,7 +9,7 @@ The loss is what ``tune`` differentiates (``tune.loss_of_gains`` on ``Problem.tr
 batch-mean last-period RMS error of the R-θ-Z robot on the spatial circle, boundary-layer
 surrogate at δ = 0.01 (the training law when the user's law is sgn), a Monte-Carlo batch of
 friction samples, free Λ, Γ, K, Q, K_L. Each variant is a value of ``Experiment.remat``:
-``default`` (``remat=True`` = ``sim.default_remat(plant)``, what ``tune`` uses),
+``default`` (``remat=True`` = ``sim.default_remat(plant)``, what ``tune`` uses in reverse mode),
 ``period+block`` (what ``remat=True`` meant for MJX and planar2 before), ``block+acceleration``,
 any other levels joined by '+', ``none`` (``remat=False``: every step's
 residuals stored; ``--no-remat`` adds it), and ``forward`` (forward mode,

@@ -8,8 +8,9 @@ The optimiser sees the unconstrained vector θ (one entry per free gain and join
     L(θ) = w_sim · L_sim(g(θ)) + w_bound · L_bound(g(θ))
 
 where g(θ) are the gains (``Parametrization``). L_sim is computed by ``simulate`` on the
-*training* experiment: the user's experiment with ``remat=True`` (periods and learning steps
-under ``jax.checkpoint``, ``sim.default_remat``: memory flat in the periods; ``sim.Experiment``),
+*training* experiment: the user's experiment with ``remat=True`` in reverse mode (periods and
+learning steps under ``jax.checkpoint``, ``sim.default_remat``: memory flat in the periods;
+``sim.Experiment``; forward mode needs no checkpoint),
 optionally fewer periods (``train_periods``), and, when the user's law
 is the exact ``sign``, the boundary-layer law s/(|s| + δ_t) (Eq. 36) in its place, with δ_t
 following the surrogate's width schedule (``Surrogate``). jnp.sign has a zero derivative almost
@@ -326,8 +327,8 @@ def gradient_mode(
 
 
 def gradient_group(backend: str | None = None) -> int | None:
-    """Samples per vmapped group in ``objective`` on ``backend`` (default JAX's): 64 on the CPU,
-    None (one vmap over the batch) elsewhere."""
+    """Samples per vmapped group in ``objective`` on ``backend`` (default JAX's):
+    ``GRADIENT_GROUP_CPU`` on the CPU, None (one vmap over the batch) elsewhere."""
     return GRADIENT_GROUP_CPU if (backend or jax.default_backend()) == "cpu" else None
 
 
