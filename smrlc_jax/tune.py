@@ -821,6 +821,19 @@ def value_and_grad(problem: Problem, delta=None, has_aux: bool = False):
     return derivatives.value_and_grad(f, problem.gradient_mode, has_aux=has_aux)
 
 
+def _training_loss(problem: Problem, exp: Experiment, gains: Gains) -> float:
+    """The loss of ``gains`` on the training batch run on ``exp`` (forward only), as a float."""
+    value, _, _ = loss_of_gains(
+        problem.loss,
+        exp,
+        gains,
+        problem.batch,
+        reaching=problem.experiment.reaching,
+        group=forward_group(problem.batch.size),
+    )
+    return float(value)
+
+
 class Evaluation(NamedTuple):
     """A loss evaluated with the user's law; host values. metrics: per-sample, per-period."""
 
@@ -1122,15 +1135,7 @@ def tune(
         by_step = {h["step"]: h for h in res.history}
         for k in sorted(candidates & set(thetas)):
             gains = problem.param.to_gains(thetas[k], problem.gains)
-            value, _, _ = loss_of_gains(
-                problem.loss,
-                exp,
-                gains,
-                problem.batch,
-                reaching=problem.experiment.reaching,
-                group=forward_group(problem.batch.size),
-            )
-            value = float(value)
+            value = _training_loss(problem, exp, gains)
             by_step[k]["user_law_loss"] = value if math.isfinite(value) else None
             if math.isfinite(value) and value < best[0]:
                 best = (value, k)
@@ -1184,15 +1189,7 @@ def random_search(
                 for k, v in theta0.items()
             }
         gains = problem.param.to_gains(theta, problem.gains)
-        loss, _, _ = loss_of_gains(
-            problem.loss,
-            exp,
-            gains,
-            problem.batch,
-            reaching=problem.experiment.reaching,
-            group=forward_group(problem.batch.size),
-        )
-        loss = float(loss)
+        loss = _training_loss(problem, exp, gains)
         if math.isfinite(loss) and loss < best[0]:
             best = (loss, theta)
         entry = {
