@@ -754,7 +754,7 @@ def run(args) -> int:
     u = lambda v: "none" if v is None else f"{1e3 * v:.4g} mm"
     print(
         f"status {res.status} after {res.steps} steps ({t_tune:.1f} s; "
-        f"gradient ≈ {multiple:.1f}× a forward pass)"
+        f"{problem.gradient_mode}-mode gradient ≈ {multiple:.1f}× a forward pass)"
     )
     print(
         f"{key} loss (user's law): before {before:.4g}, tuned {after:.4g} "
