@@ -3,7 +3,8 @@
     python -m benchmarks.bench_groups [--batches 8,16,32,64,128,256] [--groups 8,16,64]
         [--periods 2] [--repeats 5] [--out benchmarks/results/bench_groups.json]
 
-Each cell is the best of ``--repeats`` calls (compiled first) in milliseconds; '—' where the
+Each cell is the best of ``--repeats`` calls after a first (compiling) one, in milliseconds
+(``benchmarks.timing.time_compiled``; the JSON adds rollout-steps/s); '—' where the
 group is not smaller than the batch. The batch is the friction Monte-Carlo of
 ``benchmarks/bench_grad.py``. This is what ``tune.forward_group`` (and ``GRADIENT_GROUP_CPU``
 for the gradient) were chosen from: benchmarks/RESULTS.md, "Forward-only evaluations in groups".
@@ -18,19 +19,9 @@ import sys
 import time
 from pathlib import Path
 
+from benchmarks.timing import time_compiled
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _best(fn, repeats: int) -> float:
-    import jax
-
-    jax.block_until_ready(fn())
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t)
-    return min(times)
 
 
 def main(argv=None) -> int:
@@ -68,10 +59,12 @@ def main(argv=None) -> int:
             if g is not None and g >= n:
                 row[str(g)] = None
                 continue
-            fn = lambda g=g, e=exp, k=gains, b=batch: (
-                tune.observe(e, k, b, False, g).metrics.rms_error
-            )
-            row["vmap" if g is None else str(g)] = _best(fn, args.repeats) * 1e3
+            fn = lambda b, g=g, e=exp, k=gains: tune.observe(e, k, b, False, g).metrics.rms_error
+            steps = n * args.periods * exp.steps_per_period
+            timing, _ = time_compiled(fn, batch, steps, args.repeats)
+            key = "vmap" if g is None else str(g)
+            row[key] = timing["run_s"] * 1e3
+            row[key + "_rollout_steps_per_s"] = timing["rollout_steps_per_s"]
         rows.append(row)
         cells = [row["vmap"]] + [row[str(g)] for g in groups]
         print(

@@ -34,15 +34,12 @@ def value_and_grad_forward(fun: Callable, has_aux: bool = False) -> Callable:
             out = fun(unravel(x), *args)
             return out if has_aux else (out, None)
 
-        def push(v):
-            value, tangent, aux = jax.jvp(f, (flat,), (v,), has_aux=True)
-            return value, tangent, aux
-
+        push = lambda v: jax.jvp(f, (flat,), (v,), has_aux=True)  # (value, tangent, aux)
         basis = jnp.eye(flat.size, dtype=flat.dtype)
         value, tangents, aux = jax.vmap(push, out_axes=(None, 0, None))(basis)
         if jnp.ndim(value) != 0:
             raise TypeError(f"the loss must be a scalar; it has shape {jnp.shape(value)}")
-        grad = unravel(tangents.astype(flat.dtype))
+        grad = unravel(tangents)
         return ((value, aux), grad) if has_aux else (value, grad)
 
     return wrapped

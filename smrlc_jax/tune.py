@@ -15,9 +15,9 @@ optionally fewer periods (``train_periods``), and, when the user's law
 is the exact ``sign``, the boundary-layer law s/(|s| + δ_t) (Eq. 36) in its place, with δ_t
 following the surrogate's width schedule (``Surrogate``). jnp.sign has a zero derivative almost
 everywhere, so the gradient of the sign-law loss is no guide; the gradient reported is the exact
-derivative of the *surrogate* loss at the current width δ_t (reverse mode, or forward mode:
-``Problem.gradient``, ``gradient_mode``) (the plant's own
-friction uses tanh, so the closed loop is differentiable). When the user's law is ``boundary``
+derivative of the *surrogate* loss at the current width δ_t, in reverse or forward mode
+(``Problem.gradient``, ``gradient_mode``); the plant's own friction uses tanh, so the closed loop
+is differentiable. When the user's law is ``boundary``
 the training law is the user's law and the gradient is of the loss that is reported. L_bound is
 the theorem's ``sound`` ultimate bound (``theorem.bound``), differentiated as that module says:
 the partial derivative at the grid-optimal (c, σ_S) held fixed (envelope theorem); where R_S is
@@ -300,13 +300,19 @@ class Observation(NamedTuple):
 GRADIENT_GROUP_CPU = 8
 
 
+def _on_cpu(backend: str | None) -> bool:
+    return (backend or jax.default_backend()) == "cpu"
+
+
 GRADIENT_MODES = ("auto",) + derivatives.MODES
 # 'auto' takes forward mode on accelerators up to this many free gain entries. Tuning-loss
 # gradient, 10 periods, batch 4096 (benchmarks/RESULTS.md, "Gradient"): forward mode over the
 # 15 entries 6.5× its forward on an H200 (5.35 s against 0.83 s); reverse mode 26× its forward
 # on an H100 (23.5 s against the same 0.83 s), measured before the derivative rules of
 # plants/base.py and not since. Forward mode's cost grows with the entries, reverse mode's does
-# not. On the CPU reverse mode wins (5.5-6× against 16.8× for 15 entries).
+# not. 32 is a judgement, not a measurement: only 15 entries were timed; linear growth from
+# 6.5× at 15 would put 32 entries near 13×, still under the reverse mode's 26×. On the CPU
+# reverse mode wins (5.5-6× against 16.8× for 15 entries).
 FORWARD_MODE_MAX_ENTRIES = 32
 
 
@@ -320,7 +326,7 @@ def gradient_mode(
         raise ValueError(f"gradient = {requested!r}; allowed: {list(GRADIENT_MODES)}")
     if requested != "auto":
         return requested
-    if (backend or jax.default_backend()) == "cpu":
+    if _on_cpu(backend):
         return "reverse"
     few = n_entries is None or n_entries <= FORWARD_MODE_MAX_ENTRIES
     return "forward" if few else "reverse"
@@ -329,7 +335,7 @@ def gradient_mode(
 def gradient_group(backend: str | None = None) -> int | None:
     """Samples per vmapped group in ``objective`` on ``backend`` (default JAX's):
     ``GRADIENT_GROUP_CPU`` on the CPU, None (one vmap over the batch) elsewhere."""
-    return GRADIENT_GROUP_CPU if (backend or jax.default_backend()) == "cpu" else None
+    return GRADIENT_GROUP_CPU if _on_cpu(backend) else None
 
 
 # Samples per vmapped group in forward-only evaluations (``evaluate``, the surrogate's candidate
@@ -343,8 +349,7 @@ FORWARD_GROUP_CPU = 8
 def forward_group(n_samples: int, backend: str | None = None) -> int | None:
     """Samples per vmapped group for a forward-only ``observe`` of ``n_samples`` on ``backend``
     (default JAX's): ``FORWARD_GROUP_CPU`` on the CPU for 9-63 samples, else None (one vmap)."""
-    cpu = (backend or jax.default_backend()) == "cpu"
-    return FORWARD_GROUP_CPU if cpu and FORWARD_GROUP_CPU < n_samples < 64 else None
+    return FORWARD_GROUP_CPU if _on_cpu(backend) and FORWARD_GROUP_CPU < n_samples < 64 else None
 
 
 @functools.partial(ExperimentJit, static_argnames=("exp", "torque_stats", "group"))
