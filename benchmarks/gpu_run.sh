@@ -9,8 +9,9 @@
 #   mjx    the MJX plant against the analytic plant (needs mujoco + mujoco-mjx: carry the wheels
 #          in WHEELS=dir, installed into /tmp/site)
 #   scale  rollout-steps/s against batch, N and joints
-#   grad   the tuning loss's value-and-gradient against its forward (GRAD_BATCH, GRAD_VARIANTS:
-#          default forward mode then reverse mode, GRAD_LOOP=auto|rolled|unrolled)
+#   grad   the tuning loss's value-and-gradient against its forward (GRAD_BATCH: a batch or a comma
+#          list, default 4096; GRAD_VARIANTS: default forward mode then reverse mode;
+#          GRAD_LOOP=auto|rolled|unrolled; GRAD_PERIODS, default 10)
 #   tests  tests/test_sim.py and tests/test_fused.py on the GPU (TESTS=... to choose)
 # Example: STEPS="fused mjx" WHEELS=results/whl312 bash benchmarks/gpu_run.sh
 set -u
@@ -67,10 +68,14 @@ if has scale; then
   echo "rc=$?"; tail -n 25 "$OUT/scale.log"
 fi
 if has grad; then
-  stamp grad
-  timeout "${GRAD_TIMEOUT:-240}" python -m benchmarks.bench_grad --batch "${GRAD_BATCH:-4096}" --periods 10 \
-    --repeats 3 --variants "${GRAD_VARIANTS:-forward,default}" --loop "${GRAD_LOOP:-auto}" --out "$OUT/bench_grad_gpu.json" > "$OUT/bench_grad.log" 2>&1
-  echo "rc=$?"; tail -n 12 "$OUT/bench_grad.log"
+  gbs=${GRAD_BATCH:-4096}
+  for gb in ${gbs//,/ }; do  # one batch or a comma list, each its own run
+    stamp "grad batch $gb"
+    timeout "${GRAD_TIMEOUT:-240}" python -m benchmarks.bench_grad --batch "$gb" --periods "${GRAD_PERIODS:-10}" \
+      --repeats 3 --variants "${GRAD_VARIANTS:-forward,default}" --loop "${GRAD_LOOP:-auto}" \
+      --out "$OUT/bench_grad_gpu_b$gb.json" > "$OUT/bench_grad_b$gb.log" 2>&1
+    echo "rc=$?"; tail -n 6 "$OUT/bench_grad_b$gb.log"
+  done
 fi
 if has tests; then
   stamp tests
