@@ -290,10 +290,10 @@ def main(argv=None) -> int:
     global EXPERIMENT, CPU_DEVICES
     EXPERIMENT = str(Path(args.experiment).resolve()) if args.experiment else None
     CPU_DEVICES = args.cpu_devices
-    if CPU_DEVICES:  # as `smrlc tune --cpu-devices` sets the CPU up
-        from smrlc_jax.cli import use_cpu_cores
+    if CPU_DEVICES:
+        import jax
 
-        use_cpu_cores(CPU_DEVICES, collectives=True)
+        jax.config.update("jax_num_cpu_devices", CPU_DEVICES)
     if args.child:
         res = _child(
             args.child, args.variant, args.batch, args.periods, args.repeats, args.loop, args.split

@@ -147,36 +147,23 @@ PLUGINS: dict[str, tuple[str, str]] = {
 """Subcommands defined in other modules: name -> (module with add_arguments(p) and run(args), help)."""
 
 
-SINGLE_THREADED_OPS = "--xla_cpu_multi_thread_eigen=false"
-"""With the CPU split into devices, programs whose devices meet in a collective (``smrlc tune``'s
-gradient sums over the devices' samples) hung in about one run in five on the 2-core CPU (XLA
-aborts after 40 s: "Expected 2 threads to join the rendezvous"): a device's part never got a
-thread of the shared pool. With XLA's Eigen thread pool off for its ops, 0 hangs in 14 runs of
-the same tune (against 4 in 19 without)."""
-
-
-def use_cpu_cores(n: int | None, collectives: bool = False) -> None:
+def use_cpu_cores(n: int | None) -> None:
     """Expose the host's cores as ``n`` CPU devices (default: one per core available to this
     process) so that a command can split its samples over them; ``ConfigError`` for n < 1.
-    collectives: the programs will combine the devices' results (a gradient's sum), so also
-    append ``SINGLE_THREADED_OPS`` to XLA_FLAGS when more than one device results (never when
-    XLA_FLAGS names it already). Nothing changes when XLA_FLAGS already sets a device count, or
-    when the JAX backend is already up (a program that embeds smrlc_jax chose its devices)."""
+    Nothing changes when XLA_FLAGS already sets a device count, or when the JAX backend is
+    already up (a program that embeds smrlc_jax chose its devices)."""
     import jax
-
-    from smrlc_jax import xla_flags
 
     if n is not None and n < 1:
         raise ConfigError(f"--cpu-devices = {n} must be ≥ 1")
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" in flags or xla_flags.backends_initialised():
+    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
         return
     if n is None:
         n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    n = max(1, int(n or 1))
-    if collectives and n > 1 and "xla_cpu_multi_thread_eigen" not in flags:
-        os.environ["XLA_FLAGS"] = f"{flags} {SINGLE_THREADED_OPS}".strip()
-    jax.config.update("jax_num_cpu_devices", n)
+    try:
+        jax.config.update("jax_num_cpu_devices", max(1, int(n or 1)))
+    except RuntimeError:
+        pass  # the backend is already up
 
 
 def _command(name):

@@ -87,7 +87,7 @@ def add_arguments(p) -> None:
         "--cpu-devices",
         type=int,
         help="split the CPU into this many devices and the samples over them (default: one "
-        "per core, at least 4 samples each; ignored on GPU; the gradient's sum over devices "
+        "per core, at least 8 samples each; ignored on GPU; the gradient's sum over devices "
         "changes only its last bits)",
     )
 
@@ -623,7 +623,7 @@ def _plots(out: Path, setup: Setup, problem, res, evs: dict, rs) -> list[Path]:
 def run(args) -> int:
     from smrlc_jax.cli import UsageError, use_cpu_cores
 
-    use_cpu_cores(getattr(args, "cpu_devices", None), collectives=True)  # before any JAX work
+    use_cpu_cores(getattr(args, "cpu_devices", None))  # before the first JAX computation
     import jax
 
     from smrlc_jax import tune

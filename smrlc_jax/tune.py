@@ -354,19 +354,17 @@ def forward_group(n_samples: int, backend: str | None = None) -> int | None:
 
 
 # Fewest samples per device when the samples are split over several local devices (the CPU's
-# cores as devices, ``smrlc tune --cpu-devices``; several GPUs). 2-core CPU, the tuning-loss
-# gradient over 10 periods (benchmarks/RESULTS.md, "Samples over the CPU's cores"): batch 8 as
-# 4 + 4 on 2 devices 0.133 s against 0.165 s on one; batch 16 as 8 + 8 0.178 s against 0.310 s.
-SAMPLES_PER_SHARD_MIN = 4
+# cores as devices, ``smrlc tune --cpu-devices``; several GPUs): one CPU group.
+SAMPLES_PER_SHARD_MIN = 8
 
 
 def sample_shards(n_samples: int, n_devices: int | None = None) -> int:
     """Local devices that ``observe`` splits ``n_samples`` over: all ``n_devices`` (default
     ``jax.local_device_count()``) but at least ``SAMPLES_PER_SHARD_MIN`` samples each, ≥ 1.
     Each device runs its share as one program would (groups included), so the per-sample results
-    are those of one device to float rounding; the gradient's sum over devices changes its last
-    bits. 2-core CPU, batch 64, the tuning-loss gradient: 1.6-2.0× faster over 2 devices than on
-    one (benchmarks/RESULTS.md, "Samples over the CPU's cores")."""
+    do not depend on the split beyond float rounding of the groups' padding; the gradient's sum
+    over devices does, in the last bits. 2-core CPU, batch 64, the tuning-loss gradient: 1.64×
+    faster over 2 devices than on one (benchmarks/RESULTS.md, "Samples over the CPU's cores")."""
     d = jax.local_device_count() if n_devices is None else int(n_devices)
     return max(1, min(d, n_samples // SAMPLES_PER_SHARD_MIN))
 

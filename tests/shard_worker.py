@@ -2,8 +2,8 @@
 
     python tests/shard_worker.py TMPDIR
 
-In one process with the CPU as 2 devices, set up as ``smrlc tune`` does
-(``smrlc_jax.cli.use_cpu_cores(2, collectives=True)``, before any JAX computation): ``tune.observe`` of 19 samples split over the 2 devices and on one; the
+In one process with the CPU as 2 devices (``smrlc_jax.cli.use_cpu_cores(2)``, before any JAX
+computation): ``tune.observe`` of 19 samples split over the 2 devices and on one; the
 objective's value and gradient in reverse and forward mode, split and not; and ``smrlc tune
 --cpu-devices 2`` on a tiny config (16 training samples). Prints one JSON line of what it saw.
 """
@@ -19,7 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from smrlc_jax import cli  # noqa: E402
 
-cli.use_cpu_cores(2, collectives=True)
+cli.use_cpu_cores(2)
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402

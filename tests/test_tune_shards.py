@@ -21,10 +21,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_sample_shards_rule():
-    # at least SAMPLES_PER_SHARD_MIN (4) samples per device, never more devices than there are
-    assert tune.SAMPLES_PER_SHARD_MIN == 4
-    assert [tune.sample_shards(n, 2) for n in (1, 3, 4, 7, 8, 64)] == [1, 1, 1, 1, 2, 2]
-    assert [tune.sample_shards(n, 16) for n in (16, 24, 64, 1000)] == [4, 6, 16, 16]
+    # at least SAMPLES_PER_SHARD_MIN (8) samples per device, never more devices than there are
+    assert tune.SAMPLES_PER_SHARD_MIN == 8
+    assert [tune.sample_shards(n, 2) for n in (1, 7, 8, 15, 16, 64)] == [1, 1, 1, 1, 2, 2]
+    assert [tune.sample_shards(n, 16) for n in (16, 24, 64, 1000)] == [2, 3, 8, 16]
     assert tune.sample_shards(64, 1) == 1
     assert [tune.shard_size(n, s) for n, s in ((16, 2), (19, 2), (64, 3))] == [8, 10, 22]
 
