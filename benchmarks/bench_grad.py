@@ -75,7 +75,7 @@ def _label(res: dict) -> str:
 
 
 EXPERIMENT: str | None = None  # --experiment: an experiment TOML instead of the default circle
-CPU_DEVICES: int | None = None  # --cpu-devices: the CPU as this many devices
+CPU_DEVICES: int | None = None  # --cpu-devices: the CPU as this many devices, samples split over them
 
 
 def _problem(batch: int, periods: int, loop: str = "auto"):

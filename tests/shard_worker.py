@@ -41,9 +41,13 @@ def main(tmp: Path) -> dict:
     gains = prob.param.to_gains(prob.theta0(), prob.gains)
     one = tune.observe(prob.train_exp, gains, prob.batch, False, 4, 1)
     two = tune.observe(prob.train_exp, gains, prob.batch, False, 4, 2)
-    leaves = list(zip(jax.tree_util.tree_leaves(two), jax.tree_util.tree_leaves(one), strict=True))
+    leaves = zip(jax.tree_util.tree_leaves(two), jax.tree_util.tree_leaves(one), strict=True)
     out["observe_shapes_equal"] = all(a.shape == b.shape for a, b in leaves)
-    out["observe_max_rel"] = max(_rel(a, b) for a, b in leaves if a.dtype != bool)
+    out["observe_max_rel"] = max(
+        _rel(a, b)
+        for a, b in zip(jax.tree_util.tree_leaves(two), jax.tree_util.tree_leaves(one))
+        if a.dtype != bool
+    )
     out["observe_rms_error_first"] = float(np.asarray(two.metrics.rms_error)[0, -1, 0])
     real = tune.sample_shards
     for mode in ("reverse", "forward"):
