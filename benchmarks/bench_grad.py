@@ -75,7 +75,6 @@ def _label(res: dict) -> str:
 
 
 EXPERIMENT: str | None = None  # --experiment: an experiment TOML instead of the default circle
-CPU_DEVICES: int | None = None  # --cpu-devices: the CPU as this many devices, samples split over them
 
 
 def _problem(batch: int, periods: int, loop: str = "auto"):
@@ -114,7 +113,6 @@ def _loss(problem, variant: str, delta: float = 0.01):
             reaching=problem.experiment.reaching,
             sim_gains=sim,
             group=_group(variant),
-            shards=tune.sample_shards(problem.batch.size),
         )
         return value
 
@@ -142,7 +140,7 @@ def _child(
     import jax
     import numpy as np
 
-    from smrlc_jax import derivatives, sim, tune
+    from smrlc_jax import derivatives, sim
 
     problem = _problem(batch, periods, loop)
     theta = problem.theta0()
@@ -160,8 +158,6 @@ def _child(
         "dtype": run.dtype,
         "reaching": run.reaching,
         "loop": "rolled" if run.rolled else "unrolled",
-        "devices": jax.local_device_count(),
-        "sample_shards": tune.sample_shards(batch),
     }
     t0 = time.perf_counter()
     fwd = jax.jit(loss).lower(theta).compile()
@@ -218,7 +214,6 @@ def _spawn(mode, variant, batch, periods, repeats, loop="auto", split=False) -> 
     cmd += ["--batch", str(batch), "--periods", str(periods), "--repeats", str(repeats)]
     cmd += ["--loop", loop] + (["--split"] if split else [])
     cmd += ["--experiment", EXPERIMENT] if EXPERIMENT else []
-    cmd += ["--cpu-devices", str(CPU_DEVICES)] if CPU_DEVICES else []
     t = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=os.environ)
     if proc.returncode != 0:
@@ -277,23 +272,12 @@ def main(argv=None) -> int:
         help="experiment TOML (e.g. data/experiments/rtz_circle_mjx.toml; default: the "
         "embedded default circle); its plant needs a friction parameter b",
     )
-    ap.add_argument(
-        "--cpu-devices",
-        type=int,
-        help="the CPU as this many JAX devices, the samples split over them as `smrlc tune "
-        "--cpu-devices` does (default: one device)",
-    )
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_grad.json"))
     ap.add_argument("--child", choices=["forward", "grad", "memory"], help=argparse.SUPPRESS)
     ap.add_argument("--variant", default="default", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    global EXPERIMENT, CPU_DEVICES
+    global EXPERIMENT
     EXPERIMENT = str(Path(args.experiment).resolve()) if args.experiment else None
-    CPU_DEVICES = args.cpu_devices
-    if CPU_DEVICES:
-        import jax
-
-        jax.config.update("jax_num_cpu_devices", CPU_DEVICES)
     if args.child:
         res = _child(
             args.child, args.variant, args.batch, args.periods, args.repeats, args.loop, args.split
@@ -314,8 +298,7 @@ def main(argv=None) -> int:
         f"value_and_grad of the tuning loss ({args.experiment or 'default circle'}): batch {args.batch}, {args.periods} periods × {S} "
         f"steps, {base['dtype']}, reaching {base['reaching']}, loop {base['loop']}; "
         f"jax {jax.__version__}, {jax.devices()[0].platform} ({_cpu_model()}, "
-        f"{os.cpu_count()} cores), load average {load0:.1f}; samples over "
-        f"{base['sample_shards']} of {base['devices']} devices\n"
+        f"{os.cpu_count()} cores), load average {load0:.1f}\n"
         f"forward alone (one vmap): best {f_best:.3f} s, peak RSS "
         f"{_mib(base['peak_rss_bytes'])} MiB",
         flush=True,

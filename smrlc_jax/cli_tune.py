@@ -83,13 +83,6 @@ def add_arguments(p) -> None:
         "--no-baseline", action="store_true", help="skip the random-search baseline (faster)"
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument(
-        "--cpu-devices",
-        type=int,
-        help="split the CPU into this many devices and the samples over them (default: one "
-        "per core, at least 8 samples each; ignored on GPU; the gradient's sum over devices "
-        "changes only its last bits)",
-    )
 
 
 # --- the tuning config -----------------------------------------------------------------------
@@ -621,12 +614,8 @@ def _plots(out: Path, setup: Setup, problem, res, evs: dict, rs) -> list[Path]:
 
 
 def run(args) -> int:
-    from smrlc_jax.cli import UsageError, use_cpu_cores
-
-    use_cpu_cores(getattr(args, "cpu_devices", None))  # before the first JAX computation
-    import jax
-
     from smrlc_jax import tune
+    from smrlc_jax.cli import UsageError
     from smrlc_jax.results import check_writable, provenance, write_atomic, write_json
 
     t_start = time.perf_counter()
@@ -644,7 +633,6 @@ def run(args) -> int:
         raise ConfigError(f"[tune]: {err}") from None
     exp = problem.experiment
     sur_on = problem.uses_surrogate
-    shards = tune.sample_shards(problem.batch.size)
     print(
         f"tune {setup.name}: {setup.loss.kind} loss on {exp.plant.name}, {exp.controller} "
         f"({exp.reaching} law), free {', '.join(setup.free)}; {setup.steps} steps of "
@@ -656,7 +644,6 @@ def run(args) -> int:
             if sur_on
             else ""
         )
-        + (f"; training samples split over {shards} devices" if shards > 1 else "")
     )
     gains0 = setup.cfg.gains
     evs = {"train": {"before": _evaluation(tune.evaluate(problem, gains0))}}
@@ -746,8 +733,6 @@ def run(args) -> int:
         },
         "gradient_cost_multiple": multiple,
         "gradient_mode": problem.gradient_mode,
-        "sample_shards": shards,
-        "devices": [str(d) for d in jax.local_devices()[:shards]],
         "baseline": baseline,
         "provenance": provenance(config=setup.cfg.resolved, seed=setup.seed),
     }

@@ -348,40 +348,17 @@ FORWARD_GROUP_CPU = 8
 
 def forward_group(n_samples: int, backend: str | None = None) -> int | None:
     """Samples per vmapped group for a forward-only ``observe`` of ``n_samples`` on ``backend``
-    (default JAX's): ``FORWARD_GROUP_CPU`` on the CPU for 9-63 samples, else None (one vmap).
-    With the samples split over devices, ``n_samples`` is one device's share."""
+    (default JAX's): ``FORWARD_GROUP_CPU`` on the CPU for 9-63 samples, else None (one vmap)."""
     return FORWARD_GROUP_CPU if _on_cpu(backend) and FORWARD_GROUP_CPU < n_samples < 64 else None
 
 
-# Fewest samples per device when the samples are split over several local devices (the CPU's
-# cores as devices, ``smrlc tune --cpu-devices``; several GPUs): one CPU group.
-SAMPLES_PER_SHARD_MIN = 8
-
-
-def sample_shards(n_samples: int, n_devices: int | None = None) -> int:
-    """Local devices that ``observe`` splits ``n_samples`` over: all ``n_devices`` (default
-    ``jax.local_device_count()``) but at least ``SAMPLES_PER_SHARD_MIN`` samples each, ≥ 1.
-    Each device runs its share as one program would (groups included), so the per-sample results
-    do not depend on the split beyond float rounding of the groups' padding; the gradient's sum
-    over devices does, in the last bits. 2-core CPU, batch 64, the tuning-loss gradient: 1.64×
-    faster over 2 devices than on one (benchmarks/RESULTS.md, "Samples over the CPU's cores")."""
-    d = jax.local_device_count() if n_devices is None else int(n_devices)
-    return max(1, min(d, n_samples // SAMPLES_PER_SHARD_MIN))
-
-
-def shard_size(n_samples: int, shards: int) -> int:
-    """Samples per device (the last padded) when ``n_samples`` are split over ``shards``."""
-    return -(-n_samples // shards)
-
-
-@functools.partial(ExperimentJit, static_argnames=("exp", "torque_stats", "group", "shards"))
+@functools.partial(ExperimentJit, static_argnames=("exp", "torque_stats", "group"))
 def observe(
     exp: Experiment,
     gains: Gains,
     batch: SampleBatch,
     torque_stats: bool = False,
     group: int | None = None,
-    shards: int = 1,
 ):
     """``simulate`` vmapped over the samples of ``batch``; one compilation per (exp, flags).
 
@@ -390,14 +367,11 @@ def observe(
     samples, vmapped within a group and one group after another (``lax.map``; the last group
     padded with copies of the last sample, dropped from the result); the per-sample results
     equal one vmap's to float32 rounding (XLA vectorises vmaps of different sizes differently),
-    None: one vmap over all. shards: split the samples over the first ``shards`` local devices
-    (``jax.shard_map`` over a ("samples",) mesh; the gains replicated, the last device's share
-    padded with copies of the last sample and dropped), each device running its share in groups
-    of ``group``; 1: the default device only.
+    None: one vmap over all.
     """
     run = dataclasses.replace(exp, trace=torque_stats)
 
-    def one(gains, p, nom, dist, key):
+    def one(p, nom, dist, key):
         res = simulate(run, gains, p, nom, dist, key)
         if not torque_stats:
             return res.metrics, res.diverged, None, None
@@ -410,43 +384,16 @@ def observe(
             jnp.sqrt(jnp.mean(du * du, axis=1)),
         )
 
-    def local(gains, xs):  # one device's samples, in groups
-        n = xs[3].shape[0]
-        run_group = jax.vmap(one, in_axes=(None, 0, 0, 0, 0))
-        if group is None or group >= n:
-            return run_group(gains, *xs)
-        rows = -(-n // group)
-        out = jax.lax.map(lambda g: run_group(gains, *g), _pad_rows(xs, rows, group))
-        return _unpad(out, n)
-
     xs = (batch.plant_params, batch.nominal_params, batch.disturbance, batch.keys)
-    if shards <= 1:
-        return Observation(*local(gains, xs))
     n = batch.keys.shape[0]
-    P = jax.sharding.PartitionSpec
-    split = jax.shard_map(  # the gains passed in (not closed over), replicated
-        local,
-        mesh=jax.sharding.Mesh(np.array(jax.local_devices()[:shards]), ("samples",)),
-        in_specs=(P(), P("samples")),
-        out_specs=P("samples"),
-        check_vma=False,
-    )
-    out = split(gains, _unpad(_pad_rows(xs, shards, shard_size(n, shards)), None))
-    return Observation(*_unpad(out, n, flat=True))
-
-
-def _pad_rows(xs, rows: int, size: int):
-    """The samples of ``xs`` (leading axis n) as (rows, size, ...), the last row padded with
-    copies of the last sample."""
-    n = xs[3].shape[0]
-    idx = np.minimum(np.arange(rows * size), n - 1).reshape(rows, size)
-    return jax.tree_util.tree_map(lambda x: x[idx], xs)
-
-
-def _unpad(out, n: int | None, flat: bool = False):
-    """(rows, size, ...) leaves (or already flat ones) as (rows·size, ...), cut to the first n."""
-    f = (lambda x: x) if flat else (lambda x: x.reshape((-1,) + x.shape[2:]))
-    return jax.tree_util.tree_map(lambda x: f(x)[:n], out)
+    if group is None or group >= n:
+        return Observation(*jax.vmap(one)(*xs))
+    n_groups = -(-n // group)
+    idx = np.minimum(np.arange(n_groups * group), n - 1).reshape(n_groups, group)
+    grouped = jax.tree_util.tree_map(lambda x: x[idx], xs)
+    out = jax.lax.map(lambda g: jax.vmap(one)(*g), grouped)
+    out = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:])[:n], out)
+    return Observation(*out)
 
 
 # --- losses ----------------------------------------------------------------------------------
@@ -830,18 +777,16 @@ def loss_of_gains(
     sim_gains=None,
     obs=None,
     group: int | None = None,
-    shards: int = 1,
 ):
     """(loss, aux, observation) of ``gains``: the simulation runs ``exp`` with ``sim_gains``
     (default ``gains``; the surrogate's δ goes there), the bound uses ``gains`` and the user's
     law ``reaching``. observation is None for the bound alone, unless given as ``obs``.
-    group, shards: ``observe``'s (samples per vmapped group, None: one vmap; devices the samples
-    are split over)."""
+    group: ``observe``'s (samples per vmapped group; None: one vmap)."""
     total, aux = 0.0, {}
     if loss.uses_simulation:
         g = gains if sim_gains is None else sim_gains
         if obs is None:
-            obs = observe(exp, g, batch, loss.simulated.torque_stats, group, shards)
+            obs = observe(exp, g, batch, loss.simulated.torque_stats, group)
         v, a = _simulated_loss_jit(loss.simulated, obs)
         total = total + (loss.weight_simulated if loss.kind == "mix" else 1.0) * v
         aux.update({"simulated": v, **a})
@@ -866,7 +811,6 @@ def objective(problem: Problem, theta: dict, delta=None):
         reaching=problem.experiment.reaching,
         sim_gains=sim_gains,
         group=gradient_group(),
-        shards=sample_shards(problem.batch.size),
     )
     return value, aux
 
@@ -882,12 +826,6 @@ def value_and_grad(problem: Problem, delta=None, has_aux: bool = False):
     return derivatives.value_and_grad(f, problem.gradient_mode, has_aux=has_aux)
 
 
-def _forward_split(n_samples: int) -> dict:
-    """``observe``'s group and shards for a forward-only run of ``n_samples``."""
-    shards = sample_shards(n_samples)
-    return dict(group=forward_group(shard_size(n_samples, shards)), shards=shards)
-
-
 def _training_loss(problem: Problem, exp: Experiment, gains: Gains) -> float:
     """The loss of ``gains`` on the training batch run on ``exp`` (forward only), as a float."""
     value, _, _ = loss_of_gains(
@@ -896,7 +834,7 @@ def _training_loss(problem: Problem, exp: Experiment, gains: Gains) -> float:
         gains,
         problem.batch,
         reaching=problem.experiment.reaching,
-        **_forward_split(problem.batch.size),
+        group=forward_group(problem.batch.size),
     )
     return float(value)
 
@@ -920,7 +858,7 @@ def evaluate(problem: Problem, gains: Gains, batch: SampleBatch | None = None, *
     if loss.uses_simulation and loss.simulated.last_periods > exp.periods:
         raise ValueError(f"last_periods = {loss.simulated.last_periods} > {exp.periods} periods")
     stats = loss.uses_simulation and loss.simulated.torque_stats
-    obs = observe(exp, gains, batch, stats, **_forward_split(batch.size))
+    obs = observe(exp, gains, batch, stats, forward_group(batch.size))
     value, aux, _ = loss_of_gains(
         loss, exp, gains, batch, reaching=problem.experiment.reaching, obs=obs
     )
