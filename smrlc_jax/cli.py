@@ -147,6 +147,25 @@ PLUGINS: dict[str, tuple[str, str]] = {
 """Subcommands defined in other modules: name -> (module with add_arguments(p) and run(args), help)."""
 
 
+def use_cpu_cores(n: int | None) -> None:
+    """Expose the host's cores as ``n`` CPU devices (default: one per core available to this
+    process) so that a command can split its samples over them; ``ConfigError`` for n < 1, before
+    anything starts. Nothing changes when XLA_FLAGS already sets a device count, or when the JAX
+    backend is already up (a program that embeds smrlc_jax chose its devices)."""
+    import jax
+
+    from smrlc_jax import xla_flags
+
+    if n is not None and n < 1:
+        raise ConfigError(f"--cpu-devices = {n} must be ≥ 1")
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" in flags or xla_flags.backends_initialised():
+        return
+    if n is None:
+        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    jax.config.update("jax_num_cpu_devices", max(1, int(n or 1)))
+
+
 def _command(name):
     if name == "simulate":
         return cmd_simulate

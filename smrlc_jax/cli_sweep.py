@@ -109,20 +109,6 @@ def _distributed_settings(args):
     return distributed.resolve(*flags, timeout_s=args.distributed_timeout)
 
 
-def _use_cpu_cores(n: int | None) -> None:
-    """Expose the host's cores as CPU devices so the sample axis is sharded over them."""
-    import jax
-
-    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
-        return
-    if n is None:
-        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    try:
-        jax.config.update("jax_num_cpu_devices", max(1, int(n or 1)))
-    except RuntimeError:
-        pass  # the backend is already up (an embedding program chose its devices)
-
-
 def _save_npz(path: Path, arrays: dict) -> None:
     from smrlc_jax.results import write_atomic
 
@@ -230,12 +216,13 @@ class _Progress:
 
 
 def run(args) -> int:
+    from smrlc_jax.cli import use_cpu_cores
     from smrlc_jax.config import ConfigError
 
     if args.cpu_devices is not None and args.cpu_devices < 1:
         raise ConfigError(f"--cpu-devices = {args.cpu_devices} must be ≥ 1")
     dist = _distributed_settings(args)  # checked before anything starts
-    _use_cpu_cores(args.cpu_devices)
+    use_cpu_cores(args.cpu_devices)
     if dist is not None:
         from smrlc_jax import distributed
 

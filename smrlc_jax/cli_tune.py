@@ -83,6 +83,14 @@ def add_arguments(p) -> None:
         "--no-baseline", action="store_true", help="skip the random-search baseline (faster)"
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--cpu-devices",
+        type=int,
+        help="split the CPU into this many devices and the samples over them, one program and "
+        "host thread each (default: one per core, as many as give each device "
+        "sample_split.SAMPLES_PER_DEVICE_MIN samples; on GPUs the samples go over the GPUs); the "
+        "results change only in their last bits",
+    )
 
 
 # --- the tuning config -----------------------------------------------------------------------
@@ -391,9 +399,10 @@ def setup_from_dict(raw: dict, *, base_dir, name: str, steps=None, path=None) ->
     )
 
 
-def build(setup: Setup):
+def build(setup: Setup, devices=None):
     """(Problem, held-out SampleBatch or None) for a ``Setup``. The held-out samples are the
-    indices after the training ones in the same seeded stream: never used in training."""
+    indices after the training ones in the same seeded stream: never used in training.
+    devices: the local devices the samples are split over (``tune.Problem.devices``)."""
     from smrlc_jax import tune
 
     cfg = setup.cfg
@@ -432,6 +441,7 @@ def build(setup: Setup):
         batch_experiment=bexp,
         train_periods=setup.train_periods,
         gradient=setup.gradient,
+        devices=devices,
     )
     return problem, held
 
@@ -544,7 +554,7 @@ def _cost_multiple(problem, theta, delta, repeats: int = 3) -> tuple[float, floa
 
     from smrlc_jax import tune
 
-    fwd = lambda: jax.block_until_ready(tune.objective(problem, theta, delta)[0])
+    fwd = lambda: jax.block_until_ready(tune.objective_value(problem, theta, delta)[0])
     grad = lambda: jax.block_until_ready(tune.value_and_grad(problem, delta)(theta))
     fwd(), grad()
     tf, tg = [], []
@@ -614,8 +624,12 @@ def _plots(out: Path, setup: Setup, problem, res, evs: dict, rs) -> list[Path]:
 
 
 def run(args) -> int:
+    from smrlc_jax.cli import UsageError, use_cpu_cores
+
+    use_cpu_cores(getattr(args, "cpu_devices", None))  # before JAX's first computation
+    import jax
+
     from smrlc_jax import tune
-    from smrlc_jax.cli import UsageError
     from smrlc_jax.results import check_writable, provenance, write_atomic, write_json
 
     t_start = time.perf_counter()
@@ -628,11 +642,13 @@ def run(args) -> int:
     for f in OUTPUTS:
         check_writable(out / f, force=args.force)
     try:
-        problem, held = build(setup)
+        problem, held = build(setup, devices=jax.local_devices())
     except ValueError as err:
         raise ConfigError(f"[tune]: {err}") from None
     exp = problem.experiment
     sur_on = problem.uses_surrogate
+    split = problem.sample_split()
+    share_devices = [str(d) for d in split[0].devices] if split else [str(jax.local_devices()[0])]
     print(
         f"tune {setup.name}: {setup.loss.kind} loss on {exp.plant.name}, {exp.controller} "
         f"({exp.reaching} law), free {', '.join(setup.free)}; {setup.steps} steps of "
@@ -644,6 +660,7 @@ def run(args) -> int:
             if sur_on
             else ""
         )
+        + (f"; training samples split over {len(share_devices)} devices" if split else "")
     )
     gains0 = setup.cfg.gains
     evs = {"train": {"before": _evaluation(tune.evaluate(problem, gains0))}}
@@ -733,6 +750,7 @@ def run(args) -> int:
         },
         "gradient_cost_multiple": multiple,
         "gradient_mode": problem.gradient_mode,
+        "sample_devices": share_devices,
         "baseline": baseline,
         "provenance": provenance(config=setup.cfg.resolved, seed=setup.seed),
     }

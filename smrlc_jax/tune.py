@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from smrlc_jax import derivatives, theorem
+from smrlc_jax import derivatives, sample_split, theorem
 from smrlc_jax.compile_options import ExperimentJit
 from smrlc_jax.disturbance import (
     Disturbance,
@@ -396,6 +396,50 @@ def observe(
     return Observation(*out)
 
 
+@functools.partial(ExperimentJit, static_argnames=("exp", "torque_stats", "group", "wrt"))
+def _observe_vjp(
+    exp: Experiment,
+    gains: Gains,
+    batch: SampleBatch,
+    torque_stats: bool = False,
+    group: int | None = None,
+    wrt: tuple[bool, ...] = (),
+):
+    """(observation, pullback) of ``observe`` in ``gains``: the pullback, a pytree of residuals
+    on the device that computed them (``sample_split.map_vjp``), takes the cotangents of the
+    observation's leaves marked in ``wrt`` (``_loss_reads``), as a list. Leaving out the leaves
+    the loss does not read matters: a dense zero cotangent is still transposed through their
+    computation (the end-effector error's kinematics, say), where JAX's own ``value_and_grad``
+    knows them to be zero."""
+
+    def f(g):
+        obs = observe(exp, g, batch, torque_stats, group)
+        leaves = jax.tree_util.tree_leaves(obs)
+        return [x for x, w in zip(leaves, wrt, strict=True) if w], obs
+
+    _, pullback, obs = jax.vjp(f, gains, has_aux=True)
+    return obs, pullback
+
+
+def _loss_reads(spec: SimLoss, obs_shape) -> tuple[bool, ...]:
+    """Per leaf of an ``Observation`` (shapes ``obs_shape``): whether the value of
+    ``simulated_loss(spec, ·)`` reads it and it is real-valued (bool leaves have no cotangent).
+    Read off the traced program: a leaf that no operation takes cannot change the value."""
+    leaves, tree = jax.tree_util.tree_flatten(obs_shape)
+    jaxpr = jax.make_jaxpr(lambda *xs: simulated_loss(spec, tree.unflatten(xs))[0])(*leaves).jaxpr
+    read = {id(v) for e in jaxpr.eqns for v in e.invars} | {id(v) for v in jaxpr.outvars}
+    return tuple(
+        id(v) in read and jnp.issubdtype(x.dtype, jnp.inexact)
+        for v, x in zip(jaxpr.invars, leaves, strict=True)
+    )
+
+
+@jax.jit
+def _pull(pullback, cotangent):
+    """Gains cotangent of an ``_observe_vjp`` pullback."""
+    return pullback(cotangent)[0]
+
+
 # --- losses ----------------------------------------------------------------------------------
 
 
@@ -718,10 +762,19 @@ class Problem:
     batch_experiment: Experiment  # ``experiment`` on the batch's plant (e.g. Stribeck-wrapped)
     train_periods: int | None = None
     gradient: str = "auto"  # derivative mode, one of GRADIENT_MODES (``gradient_mode``)
+    # Local devices the samples are split over (``sample_split``: one program per device, one
+    # host thread each); None: JAX's default device alone. The CPU's cores become devices with
+    # jax.config.update("jax_num_cpu_devices", n) before JAX's first computation. Splits the
+    # forward passes and the reverse-mode gradient; forward mode runs on the first device.
+    devices: tuple | None = None
 
     def __post_init__(self):
         exp = self.experiment
         gradient_mode(self.gradient)
+        if self.devices is not None:
+            self.devices = tuple(self.devices)
+            if not self.devices:
+                raise ValueError("devices = (): give at least one device, or None for the default")
         if self.train_periods is not None and not 1 <= self.train_periods:
             raise ValueError(f"train_periods = {self.train_periods} must be ≥ 1")
         if "delta" in self.param.free and self.surrogate.active(exp.reaching):
@@ -766,6 +819,22 @@ class Problem:
     def theta0(self) -> dict:
         return self.param.to_theta(self.gains, self.experiment.dtype)
 
+    def sample_split(self, batch: SampleBatch | None = None):
+        """(split, shares) of ``batch`` (default the training batch) over ``devices``
+        (``sample_split.plan``), or None when the samples stay on one device. The training
+        batch's shares are made once and kept."""
+        if self.devices is None or len(self.devices) < 2:
+            return None
+        train = batch is None or batch is self.batch
+        if train and getattr(self, "_train_split", None) is not None:
+            return self._train_split
+        b = self.batch if batch is None else batch
+        split = sample_split.plan(b.size, self.devices)
+        out = None if len(split) < 2 else (split, split.scatter(b))
+        if train:
+            self._train_split = out
+        return out
+
 
 def loss_of_gains(
     loss: Loss,
@@ -797,12 +866,19 @@ def loss_of_gains(
     return total, aux, obs
 
 
-def objective(problem: Problem, theta: dict, delta=None):
-    """(loss, aux) of θ as the optimiser sees it (the training experiment, δ_t = ``delta``)."""
+def _gains_pair(problem: Problem, theta: dict, delta=None) -> tuple[Gains, Gains]:
+    """(gains, simulated gains) of θ: the simulation's carry the surrogate's δ_t = ``delta``."""
     gains = _to_gains(problem.param, theta, problem.gains)
     sim_gains = gains
     if delta is not None and problem.uses_surrogate:
         sim_gains = gains._replace(delta=jnp.full_like(gains.delta, delta))
+    return gains, sim_gains
+
+
+def objective(problem: Problem, theta: dict, delta=None):
+    """(loss, aux) of θ as the optimiser sees it (the training experiment, δ_t = ``delta``), on
+    one device (traceable: what ``value_and_grad`` differentiates without a sample split)."""
+    gains, sim_gains = _gains_pair(problem, theta, delta)
     value, aux, _ = loss_of_gains(
         problem.loss,
         problem.train_exp,
@@ -815,9 +891,48 @@ def objective(problem: Problem, theta: dict, delta=None):
     return value, aux
 
 
+def _observe_samples(problem: Problem, exp: Experiment, gains: Gains, batch, torque_stats, group):
+    """``observe`` of ``batch`` (the training batch or another), split over the problem's devices
+    when it has several (forward only; ``group(n)`` gives each share's group size)."""
+    split = problem.sample_split(batch)
+    if split is None:
+        return observe(exp, gains, batch, torque_stats, group(batch.size))
+    split, shares = split
+    run = lambda g, s: observe(exp, g, s, torque_stats, group(s.size))
+    return sample_split.map_forward(split, run, gains, shares)
+
+
+def objective_value(problem: Problem, theta: dict, delta=None):
+    """(loss, aux) of ``objective``, forward only, the samples split over the problem's devices
+    when it has several (not traceable then: for host-side evaluations such as timing)."""
+    gains, sim_gains = _gains_pair(problem, theta, delta)
+    obs = None
+    if problem.loss.uses_simulation:
+        stats = problem.loss.simulated.torque_stats
+        grp = lambda n: gradient_group()
+        obs = _observe_samples(problem, problem.train_exp, sim_gains, problem.batch, stats, grp)
+    value, aux, _ = loss_of_gains(
+        problem.loss,
+        problem.train_exp,
+        gains,
+        problem.batch,
+        reaching=problem.experiment.reaching,
+        obs=obs,
+    )
+    return value, aux
+
+
 def value_and_grad(problem: Problem, delta=None, has_aux: bool = False):
     """θ ↦ (loss, ∂loss/∂θ) of ``objective`` (``((loss, aux), grad)`` with ``has_aux``), in the
-    problem's derivative mode (``Problem.gradient_mode``)."""
+    problem's derivative mode (``Problem.gradient_mode``). In reverse mode with the samples split
+    over several devices (``Problem.devices``) the same derivative is computed in two passes:
+    each device's ``jax.vjp`` of its share's observation, the loss and its cotangent on the first
+    device, then each device's pullback, the gains' cotangents summed (``sample_split.map_vjp``):
+    any loss of the whole batch (CVaR, max) is differentiated exactly, not as a sum over shares.
+    """
+    split = problem.sample_split()
+    if split is not None and problem.gradient_mode == "reverse" and problem.loss.uses_simulation:
+        return _split_value_and_grad(problem, split, delta, has_aux)
 
     def f(th):
         value, aux = objective(problem, th, delta)
@@ -826,15 +941,50 @@ def value_and_grad(problem: Problem, delta=None, has_aux: bool = False):
     return derivatives.value_and_grad(f, problem.gradient_mode, has_aux=has_aux)
 
 
+def _split_value_and_grad(problem: Problem, split, delta, has_aux: bool):
+    split, shares = split
+    exp = problem.train_exp
+    stats = problem.loss.simulated.torque_stats
+    group = gradient_group()
+    gains0, _ = _gains_pair(problem, problem.theta0(), delta)
+    obs_shape = jax.eval_shape(lambda g, b: observe(exp, g, b, stats, group), gains0, problem.batch)
+    wrt = _loss_reads(problem.loss.simulated, obs_shape)
+    fwd = lambda g, s: _observe_vjp(exp, g, s, stats, group, wrt)
+
+    def tail(obs, gains):
+        value, aux, _ = loss_of_gains(
+            problem.loss,
+            exp,
+            gains,
+            problem.batch,
+            reaching=problem.experiment.reaching,
+            obs=obs,
+        )
+        return value, aux
+
+    def vg(theta):
+        (gains, sim_gains), head_pullback = jax.vjp(
+            lambda th: _gains_pair(problem, th, delta), theta
+        )
+        obs, obs_pullback = sample_split.map_vjp(split, fwd, _pull, sim_gains, shares)
+        value, tail_pullback, aux = jax.vjp(tail, obs, gains, has_aux=True)
+        obs_bar, gains_bar = tail_pullback(jnp.ones_like(value))
+        read = [x for x, w in zip(jax.tree_util.tree_leaves(obs_bar), wrt, strict=True) if w]
+        sim_bar = obs_pullback(read)
+        (grad,) = head_pullback((gains_bar, sim_bar))
+        return ((value, aux), grad) if has_aux else (value, grad)
+
+    return vg
+
+
 def _training_loss(problem: Problem, exp: Experiment, gains: Gains) -> float:
     """The loss of ``gains`` on the training batch run on ``exp`` (forward only), as a float."""
+    obs = None
+    if problem.loss.uses_simulation:
+        stats = problem.loss.simulated.torque_stats
+        obs = _observe_samples(problem, exp, gains, problem.batch, stats, forward_group)
     value, _, _ = loss_of_gains(
-        problem.loss,
-        exp,
-        gains,
-        problem.batch,
-        reaching=problem.experiment.reaching,
-        group=forward_group(problem.batch.size),
+        problem.loss, exp, gains, problem.batch, reaching=problem.experiment.reaching, obs=obs
     )
     return float(value)
 
@@ -858,7 +1008,7 @@ def evaluate(problem: Problem, gains: Gains, batch: SampleBatch | None = None, *
     if loss.uses_simulation and loss.simulated.last_periods > exp.periods:
         raise ValueError(f"last_periods = {loss.simulated.last_periods} > {exp.periods} periods")
     stats = loss.uses_simulation and loss.simulated.torque_stats
-    obs = observe(exp, gains, batch, stats, forward_group(batch.size))
+    obs = _observe_samples(problem, exp, gains, batch, stats, forward_group)
     value, aux, _ = loss_of_gains(
         loss, exp, gains, batch, reaching=problem.experiment.reaching, obs=obs
     )
