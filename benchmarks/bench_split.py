@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import sys
 import time
@@ -109,7 +108,9 @@ def main(argv=None) -> int:
         "date": time.strftime("%Y-%m-%d"),
         "cpu": cpu_model(),
         "cpu_devices": jax.local_device_count(),
-        "cores_available": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+        "cores_available": len(os.sched_getaffinity(0))
+        if hasattr(os, "sched_getaffinity")
+        else None,
         "dtype": "float32",
         "rows": rows,
         "provenance": provenance(),
