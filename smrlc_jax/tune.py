@@ -27,7 +27,10 @@ evaluated again with the user's own law (``evaluate``), and those are the number
 
 Layers: this module computes; it does not read files or print (``cli_tune`` does). Every
 simulation goes through one jitted, vmapped function per experiment (``observe``), whose VJP is
-compiled once and reused by every loss built on it.
+compiled once and reused by every loss built on it. With ``Problem.devices`` the samples are split
+over several local devices (the CPU's cores, or GPUs), one program per device
+(``sample_split``); the reverse-mode gradient then takes two passes and stays exact for any loss
+of the whole batch.
 """
 
 from __future__ import annotations
