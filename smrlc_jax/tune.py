@@ -828,14 +828,14 @@ class Problem:
         batch's shares are made once and kept."""
         if self.devices is None or len(self.devices) < 2:
             return None
-        train = batch is None or batch is self.batch
-        if train and getattr(self, "_train_split", None) is not None:
-            return self._train_split
         b = self.batch if batch is None else batch
+        kept = getattr(self, "_train_split", None)  # (batch, devices, result)
+        if kept is not None and kept[0] is b and kept[1] == self.devices:
+            return kept[2]
         split = sample_split.plan(b.size, self.devices)
         out = None if len(split) < 2 else (split, split.scatter(b))
-        if train:
-            self._train_split = out
+        if b is self.batch:
+            self._train_split = (b, self.devices, out)
         return out
 
 
