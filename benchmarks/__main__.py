@@ -7,7 +7,10 @@ Same closed loop everywhere: the paper's R-θ-Z robot on the default circle (Δt
 4 semi-implicit Euler substeps, SMRLC with the nodal law, N = 100, a = 5), the batch being a
 friction scale. rollout-steps/s = batch × Δt-steps / wall time, compile time apart (the first
 call is timed as compile_s, the best of the next ``repeats`` calls as the run). Before any
-timing, the NumPy loop, the vectorised NumPy loop and smrlc_jax are checked to agree.
+timing, the NumPy loop, the vectorised NumPy loop and smrlc_jax are checked to agree. On a CPU
+of several cores, the largest batches also run with the CPU split into one device per core and
+the batch over them (``smrlc_jax_<n>cpu/<batch>``, in a child process; what ``smrlc sweep``
+does), its first sample checked against the one-device run; ``--no-cores`` skips it.
 """
 
 from __future__ import annotations
@@ -15,6 +18,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
+import subprocess
 import sys
 import time
 
@@ -43,10 +48,14 @@ def _setup(periods, N=100, dtype="float32", **exp_kw):
     return cfg, exp
 
 
-def bench_jax(cfg, exp, batch, repeats=2):
-    """smrlc_jax, vmapped over a batch of friction scales."""
+def bench_jax(cfg, exp, batch, repeats=2, devices=None):
+    """smrlc_jax, vmapped over a batch of friction scales; with ``devices``, the batch split over
+    them (a 1-D mesh; XLA partitions the vmap, the samples never meet, so no communication)."""
     scales = jnp.linspace(0.5, 1.5, batch)
     params = jax.vmap(lambda s: cfg.plant_params._replace(b=cfg.plant_params.b * s, Fc=cfg.plant_params.Fc * s))(scales)
+    if devices is not None:
+        mesh = jax.sharding.Mesh(np.array(devices), ("samples",))
+        params = jax.device_put(params, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("samples")))
 
     @jax.jit
     def run(p):
@@ -151,6 +160,22 @@ def check_agreement(rtol=1e-9):
     return {"jax_vs_numpy_loop_rel": err_loop, "numpy_vectorised_vs_loop_rel": err_vec, "agree": ok}
 
 
+def bench_jax_cores(batch, periods, loop, unroll, cores):
+    """``bench_jax`` with the CPU as ``cores`` devices and the batch split over them, in a child
+    process (the CPU is split before JAX starts; the parent keeps one device)."""
+    cmd = [sys.executable, "-m", "benchmarks", "--child-cores", str(cores), "--batches", str(batch),
+           "--periods", str(periods), "--loop", loop, "--unroll", str(unroll)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    if proc.returncode != 0:
+        _log(f"cores child failed: {proc.stderr[-2000:]}")
+        return None
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m benchmarks")
     ap.add_argument("--quick", action="store_true", help="small run, under a minute on a 2-core CPU")
@@ -162,7 +187,15 @@ def main(argv=None):
     ap.add_argument("--rtol", type=float, default=1e-9, help="agreement tolerance (float64)")
     ap.add_argument("--skip-baselines", action="store_true", help="only smrlc_jax (e.g. on a GPU)")
     ap.add_argument("--scale", action="store_true", help="also vary N (25, 100, 400)")
+    ap.add_argument("--no-cores", action="store_true", help="skip the batch over all CPU cores")
+    ap.add_argument("--child-cores", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.child_cores:  # one bench_jax over the CPU split into that many devices: JSON out
+        jax.config.update("jax_num_cpu_devices", args.child_cores)
+        cfg, exp = _setup(args.periods, loop=args.loop, unroll=args.unroll)
+        r = bench_jax(cfg, exp, int(args.batches), devices=jax.devices())
+        print(json.dumps({**r, "devices": jax.device_count()}))
+        return 0
     backend = jax.default_backend()
     dev = jax.devices()[0]
     out = {"date": time.strftime("%Y-%m-%d"), "jax": jax.__version__, "backend": backend,
@@ -195,6 +228,15 @@ def main(argv=None):
     for b in batches:
         m[f"smrlc_jax/{b}"] = bench_jax(cfg, exp, b)
         _log(f"smrlc_jax batch {b}: {m[f'smrlc_jax/{b}']['rollout_steps_per_s']:.3g} steps/s, compile {m[f'smrlc_jax/{b}']['compile_s']:.1f} s")
+    cores = _cores()
+    if backend == "cpu" and cores > 1 and not args.no_cores:
+        for b in [x for x in batches if x >= 64 * cores][-2:]:
+            r = bench_jax_cores(b, periods, args.loop, args.unroll, cores)
+            if r is not None:
+                one = m[f"smrlc_jax/{b}"]["ee_last_mm"]  # the same first sample, one device
+                r["ee_last_rel_to_one_device"] = abs(r["ee_last_mm"] - one) / abs(one)
+                m[f"smrlc_jax_{cores}cpu/{b}"] = r
+                _log(f"smrlc_jax batch {b} over {cores} CPU devices: {r['rollout_steps_per_s']:.3g} steps/s")
     if args.scale:
         bs = batches[-1]
         for N in (25, 100, 400):
