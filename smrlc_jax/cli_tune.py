@@ -87,9 +87,9 @@ def add_arguments(p) -> None:
         "--cpu-devices",
         type=int,
         help="split the CPU into this many devices and the samples over them, one program and "
-        "host thread each (default: one per core, as many as give each device "
-        "sample_split.SAMPLES_PER_DEVICE_MIN samples; on GPUs the samples go over the GPUs); the "
-        "results change only in their last bits",
+        "host thread each (default: one per core, as many devices as get 8 samples each; on "
+        "GPUs the samples go over the GPUs); each loss and gradient equals one device's to float "
+        "rounding",
     )
 
 

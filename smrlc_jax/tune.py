@@ -905,6 +905,20 @@ def _observe_samples(problem: Problem, exp: Experiment, gains: Gains, batch, tor
     return sample_split.map_forward(split, run, gains, shares)
 
 
+def _loss_of_observation(problem: Problem, gains: Gains, obs):
+    """(loss, aux) of the problem's loss at ``gains`` from an observation already made (None
+    for the bound alone)."""
+    value, aux, _ = loss_of_gains(
+        problem.loss,
+        problem.train_exp,  # not run: the observation is given
+        gains,
+        problem.batch,
+        reaching=problem.experiment.reaching,
+        obs=obs,
+    )
+    return value, aux
+
+
 def objective_value(problem: Problem, theta: dict, delta=None):
     """(loss, aux) of ``objective``, forward only, the samples split over the problem's devices
     when it has several (not traceable then: for host-side evaluations such as timing)."""
@@ -914,15 +928,7 @@ def objective_value(problem: Problem, theta: dict, delta=None):
         stats = problem.loss.simulated.torque_stats
         grp = lambda n: gradient_group()
         obs = _observe_samples(problem, problem.train_exp, sim_gains, problem.batch, stats, grp)
-    value, aux, _ = loss_of_gains(
-        problem.loss,
-        problem.train_exp,
-        gains,
-        problem.batch,
-        reaching=problem.experiment.reaching,
-        obs=obs,
-    )
-    return value, aux
+    return _loss_of_observation(problem, gains, obs)
 
 
 def value_and_grad(problem: Problem, delta=None, has_aux: bool = False):
@@ -953,17 +959,7 @@ def _split_value_and_grad(problem: Problem, split, delta, has_aux: bool):
     obs_shape = jax.eval_shape(lambda g, b: observe(exp, g, b, stats, group), gains0, problem.batch)
     wrt = _loss_reads(problem.loss.simulated, obs_shape)
     fwd = lambda g, s: _observe_vjp(exp, g, s, stats, group, wrt)
-
-    def tail(obs, gains):
-        value, aux, _ = loss_of_gains(
-            problem.loss,
-            exp,
-            gains,
-            problem.batch,
-            reaching=problem.experiment.reaching,
-            obs=obs,
-        )
-        return value, aux
+    tail = lambda obs, gains: _loss_of_observation(problem, gains, obs)
 
     def vg(theta):
         (gains, sim_gains), head_pullback = jax.vjp(
@@ -986,10 +982,7 @@ def _training_loss(problem: Problem, exp: Experiment, gains: Gains) -> float:
     if problem.loss.uses_simulation:
         stats = problem.loss.simulated.torque_stats
         obs = _observe_samples(problem, exp, gains, problem.batch, stats, forward_group)
-    value, _, _ = loss_of_gains(
-        problem.loss, exp, gains, problem.batch, reaching=problem.experiment.reaching, obs=obs
-    )
-    return float(value)
+    return float(_loss_of_observation(problem, gains, obs)[0])
 
 
 class Evaluation(NamedTuple):
@@ -1012,9 +1005,7 @@ def evaluate(problem: Problem, gains: Gains, batch: SampleBatch | None = None, *
         raise ValueError(f"last_periods = {loss.simulated.last_periods} > {exp.periods} periods")
     stats = loss.uses_simulation and loss.simulated.torque_stats
     obs = _observe_samples(problem, exp, gains, batch, stats, forward_group)
-    value, aux, _ = loss_of_gains(
-        loss, exp, gains, batch, reaching=problem.experiment.reaching, obs=obs
-    )
+    value, aux = _loss_of_observation(problem, gains, obs)
     metrics = Metrics(*(np.asarray(x) for x in obs.metrics))
     return Evaluation(float(value), _host(aux), metrics, np.asarray(obs.diverged))
 

@@ -158,6 +158,17 @@ def test_problem_rejects_no_devices():
         dataclasses.replace(_small_problem(tune.Loss("simulated"), n=2), devices=())
 
 
+def test_tune_help_names_the_minimum_share():
+    import argparse
+
+    from smrlc_jax import cli_tune
+
+    p = argparse.ArgumentParser()
+    cli_tune.add_arguments(p)
+    help_text = " ".join(p.format_help().split())
+    assert f"get {sample_split.SAMPLES_PER_DEVICE_MIN} samples each" in help_text
+
+
 def test_tune_cpu_devices_must_be_positive(capsys):
     assert main(["tune", "--config", "no-such.toml", "--cpu-devices", "0"]) == 2
     assert "--cpu-devices = 0 must be ≥ 1" in capsys.readouterr().err
