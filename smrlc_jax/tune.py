@@ -870,7 +870,7 @@ def loss_of_gains(
 
 
 def _gains_pair(problem: Problem, theta: dict, delta=None) -> tuple[Gains, Gains]:
-    """(gains, simulated gains) of θ: the simulation's carry the surrogate's δ_t = ``delta``."""
+    """(gains, simulated gains) of θ; the simulated gains carry the surrogate's δ_t = ``delta``."""
     gains = _to_gains(problem.param, theta, problem.gains)
     sim_gains = gains
     if delta is not None and problem.uses_surrogate:
