@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import subprocess
 import sys
 import time
@@ -30,6 +29,7 @@ import numpy as np
 from benchmarks import numpy_reference as npref
 from benchmarks.timing import time_compiled
 from smrlc_jax import config
+from smrlc_jax.cli import cpu_cores
 from smrlc_jax.sim import simulate
 from smrlc_jax.trajectory import reference
 
@@ -172,10 +172,6 @@ def bench_jax_cores(batch, periods, loop, unroll, cores):
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def _cores() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m benchmarks")
     ap.add_argument("--quick", action="store_true", help="small run, under a minute on a 2-core CPU")
@@ -228,7 +224,7 @@ def main(argv=None):
     for b in batches:
         m[f"smrlc_jax/{b}"] = bench_jax(cfg, exp, b)
         _log(f"smrlc_jax batch {b}: {m[f'smrlc_jax/{b}']['rollout_steps_per_s']:.3g} steps/s, compile {m[f'smrlc_jax/{b}']['compile_s']:.1f} s")
-    cores = _cores()
+    cores = cpu_cores()
     if backend == "cpu" and cores > 1 and not args.no_cores:
         for b in [x for x in batches if x >= 64 * cores][-2:]:
             r = bench_jax_cores(b, periods, args.loop, args.unroll, cores)

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 import sys
 import time
 from pathlib import Path
@@ -84,7 +83,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_split.json"))
     args = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT))
-    from smrlc_jax.cli import use_cpu_cores
+    from smrlc_jax.cli import cpu_cores, use_cpu_cores
 
     use_cpu_cores(args.cpu_devices)
     import jax
@@ -108,9 +107,7 @@ def main(argv=None) -> int:
         "date": time.strftime("%Y-%m-%d"),
         "cpu": cpu_model(),
         "cpu_devices": jax.local_device_count(),
-        "cores_available": len(os.sched_getaffinity(0))
-        if hasattr(os, "sched_getaffinity")
-        else None,
+        "cores_available": cpu_cores(),
         "dtype": "float32",
         "rows": rows,
         "provenance": provenance(),

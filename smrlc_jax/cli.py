@@ -147,6 +147,13 @@ PLUGINS: dict[str, tuple[str, str]] = {
 """Subcommands defined in other modules: name -> (module with add_arguments(p) and run(args), help)."""
 
 
+def cpu_cores() -> int:
+    """The CPU cores this process may run on (its affinity where the OS tells it), at least 1."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return os.cpu_count() or 1
+
+
 def use_cpu_cores(n: int | None) -> None:
     """Expose the host's cores as ``n`` CPU devices (default: one per core available to this
     process) so that a command can split its samples over them; ``ConfigError`` for n < 1, before
@@ -161,9 +168,7 @@ def use_cpu_cores(n: int | None) -> None:
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" in flags or xla_flags.backends_initialised():
         return
-    if n is None:
-        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    jax.config.update("jax_num_cpu_devices", max(1, int(n or 1)))
+    jax.config.update("jax_num_cpu_devices", cpu_cores() if n is None else n)
 
 
 def _command(name):

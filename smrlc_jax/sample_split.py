@@ -9,7 +9,7 @@ residuals where they were computed, and the pullback cuts the output cotangent i
 shares, runs each device's pullback in its own thread and sums the x̄ on the first device.
 
 Nothing here puts devices into one program: XLA's CPU all-reduce, which a ``jax.shard_map`` over
-the CPU's cores needs for a gradient's sum, hung in its rendezvous in about one run in five on
+the CPU's cores needs for a gradient's sum, hung in its rendezvous in 8 of 50 runs on
 the 2-core CPU (benchmarks/RESULTS.md, "The tuning samples over the CPU's two cores"); separate
 programs meet only here, on the host. Each device compiles its own program (once; the threads
 compile at the same time). A share's results equal the whole batch's to float rounding; sums

@@ -955,9 +955,13 @@ def _split_value_and_grad(problem: Problem, split, delta, has_aux: bool):
     exp = problem.train_exp
     stats = problem.loss.simulated.torque_stats
     group = gradient_group()
-    gains0, _ = _gains_pair(problem, problem.theta0(), delta)
-    obs_shape = jax.eval_shape(lambda g, b: observe(exp, g, b, stats, group), gains0, problem.batch)
-    wrt = _loss_reads(problem.loss.simulated, obs_shape)
+    key = (exp, problem.loss.simulated, group)  # tune asks for a new function every step
+    kept = getattr(problem, "_loss_reads", None)
+    if kept is None or kept[0] != key:
+        gains0, _ = _gains_pair(problem, problem.theta0(), delta)
+        shape = jax.eval_shape(lambda g, b: observe(exp, g, b, stats, group), gains0, problem.batch)
+        problem._loss_reads = kept = (key, _loss_reads(problem.loss.simulated, shape))
+    wrt = kept[1]
     fwd = lambda g, s: _observe_vjp(exp, g, s, stats, group, wrt)
     tail = lambda obs, gains: _loss_of_observation(problem, gains, obs)
 
