@@ -7,14 +7,52 @@ from smrlc_jax import xla_flags as _xla_flags  # noqa: E402
 
 _xla_flags.apply()  # before anything initialises a JAX backend: see smrlc_jax/xla_flags.py
 
-from smrlc_jax.config import Config, ConfigError, load  # noqa: E402
-from smrlc_jax.control.learning import LearningLaw  # noqa: E402
-from smrlc_jax.disturbance import Disturbance, MonteCarloSpec, sample, spec_from_dict  # noqa: E402
-from smrlc_jax.gains import Gains, make_gains  # noqa: E402
-from smrlc_jax.montecarlo import run_batch  # noqa: E402
-from smrlc_jax.plants import PLANAR2, PLANTS, RTZ, Plant, lagrangian_plant  # noqa: E402
-from smrlc_jax.sim import Experiment, Metrics, SimResult, Trace, simulate, simulate_jit  # noqa: E402
-from smrlc_jax.trajectory import Circle, JointCosine, Square, reference  # noqa: E402
+# The public names are imported on first use (PEP 562), so that ``import smrlc_jax`` (and the
+# ``smrlc`` command's argument parsing, ``--help`` and ``--version``) does not import JAX.
+_EXPORTS = {
+    "Config": "smrlc_jax.config",
+    "ConfigError": "smrlc_jax.validate",
+    "load": "smrlc_jax.config",
+    "LearningLaw": "smrlc_jax.control.learning",
+    "Disturbance": "smrlc_jax.disturbance",
+    "MonteCarloSpec": "smrlc_jax.disturbance",
+    "sample": "smrlc_jax.disturbance",
+    "spec_from_dict": "smrlc_jax.disturbance",
+    "Gains": "smrlc_jax.gains",
+    "make_gains": "smrlc_jax.gains",
+    "run_batch": "smrlc_jax.montecarlo",
+    "PLANAR2": "smrlc_jax.plants",
+    "PLANTS": "smrlc_jax.plants",
+    "RTZ": "smrlc_jax.plants",
+    "Plant": "smrlc_jax.plants",
+    "lagrangian_plant": "smrlc_jax.plants",
+    "Experiment": "smrlc_jax.sim",
+    "Metrics": "smrlc_jax.sim",
+    "SimResult": "smrlc_jax.sim",
+    "Trace": "smrlc_jax.sim",
+    "simulate": "smrlc_jax.sim",
+    "simulate_jit": "smrlc_jax.sim",
+    "Circle": "smrlc_jax.trajectory",
+    "JointCosine": "smrlc_jax.trajectory",
+    "Square": "smrlc_jax.trajectory",
+    "reference": "smrlc_jax.trajectory",
+}
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'smrlc_jax' has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted([*globals(), *_EXPORTS])
+
 
 __all__ = [
     "Circle",

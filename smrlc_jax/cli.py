@@ -12,8 +12,9 @@ import time
 import traceback
 from pathlib import Path
 
-from smrlc_jax.config import ConfigError
+from smrlc_jax import choices
 from smrlc_jax.results import OutputExistsError
+from smrlc_jax.validate import ConfigError
 
 
 class UsageError(Exception):
@@ -23,7 +24,7 @@ class UsageError(Exception):
 def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="experiment TOML (default: the embedded rtz_circle.toml)")
     p.add_argument("--periods", type=int, help="number of periods (overrides the config)")
-    p.add_argument("--dtype", choices=["float32", "float64"], help="floating-point precision")
+    p.add_argument("--dtype", choices=choices.DTYPES, help="floating-point precision")
     p.add_argument("--force", action="store_true", help="replace existing results")
 
 
@@ -32,21 +33,52 @@ def _parser() -> argparse.ArgumentParser:
         prog="smrlc",
         description="Sliding-mode repetitive learning control (Liu & Lee 2000) in JAX.",
     )
+    ap.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = ap.add_subparsers(dest="command", required=True)
     p = sub.add_parser("simulate", help="run one closed-loop simulation, print per-period errors")
     _add_common(p)
-    p.add_argument("--controller", help="pd | smc | smrlc")
-    p.add_argument("--learning", help="learning law: nodal | messner | direct")
-    p.add_argument("--reaching", help="sign | boundary")
-    p.add_argument("--smc-scaling", help="literal | normalized")
+    p.add_argument("--controller", choices=choices.CONTROLLERS, help="feedback law")
     p.add_argument(
-        "--out", help="JSON results file (default results/simulate/<name>_<controller>.json)"
+        "--learning", choices=choices.LAWS, help="learning law (--controller smrlc only)"
+    )
+    p.add_argument(
+        "--reaching",
+        choices=choices.REACHING,
+        help="reaching law: sgn(s) or the boundary layer of Eq. 36 (smc and smrlc only)",
+    )
+    p.add_argument(
+        "--smc-scaling",
+        choices=choices.SMC_SCALINGS,
+        help="whether the SMC's reaching terms are scaled by the inertia (--controller smc only)",
+    )
+    p.add_argument(
+        "--out",
+        help="JSON results file (default results/simulate/<name>_<what varies>.json: "
+        "controller, learning law, reaching law, SMC scaling, dtype when float64)",
+    )
+    p.add_argument(
+        "--no-figures",
+        action="store_true",
+        help="skip the figures written beside the JSON (per-period error; e, s, u of the first "
+        "and last period)",
     )
     for name, (module, help_) in PLUGINS.items():
         mod = importlib.import_module(module)
         sp = sub.add_parser(name, help=help_)
         mod.add_arguments(sp)
     return ap
+
+
+def _version() -> str:
+    """The installed distribution's version (the package's own when it is not installed)."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("smrlc-jax")
+    except metadata.PackageNotFoundError:
+        from smrlc_jax import __version__
+
+        return __version__
 
 
 def _overrides(args) -> dict:
@@ -154,6 +186,32 @@ def cpu_cores() -> int:
     return os.cpu_count() or 1
 
 
+MAX_DEVICES_PER_CORE = 8
+"""``--cpu-devices`` above this many devices per core is refused: each device is one more host
+thread and program, and beyond one per core they only take turns on the same cores."""
+
+
+def check_cpu_devices(n: int | None, cores: int | None = None) -> None:
+    """Refuse (``ConfigError``) more than ``MAX_DEVICES_PER_CORE`` CPU devices per core and warn
+    on stderr about more devices than cores (allowed: the results do not depend on it, but it
+    is slower than one device per core). cores: default ``cpu_cores()``."""
+    if n is None:
+        return
+    cores = cpu_cores() if cores is None else cores
+    if n > MAX_DEVICES_PER_CORE * cores:
+        raise ConfigError(
+            f"--cpu-devices = {n} on {cores} CPU core(s): at most "
+            f"{MAX_DEVICES_PER_CORE * cores} ({MAX_DEVICES_PER_CORE} per core); one per core "
+            f"({cores}) is the fastest"
+        )
+    if n > cores:
+        print(
+            f"smrlc: warning: --cpu-devices = {n} but this process may use {cores} CPU core(s); "
+            f"the extra devices take turns on the same cores (slower than --cpu-devices {cores})",
+            file=sys.stderr,
+        )
+
+
 def use_cpu_cores(n: int | None) -> None:
     """Expose the host's cores as ``n`` CPU devices (default: one per core available to this
     process) so that a command can split its samples over them; ``ConfigError`` for n < 1, before
@@ -165,6 +223,7 @@ def use_cpu_cores(n: int | None) -> None:
 
     if n is not None and n < 1:
         raise ConfigError(f"--cpu-devices = {n} must be ≥ 1")
+    check_cpu_devices(n)
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" in flags or xla_flags.backends_initialised():
         return

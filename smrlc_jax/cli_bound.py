@@ -28,7 +28,7 @@ import math
 
 import numpy as np
 
-from smrlc_jax.config import ConfigError
+from smrlc_jax.validate import ConfigError
 
 GAIN_FLAGS = {"lambda_": ("Lambda", "--lambda"), "gamma_": ("Gamma", "--gamma"),
               "K": ("K", "--K"), "Q": ("Q", "--Q")}  # fmt: skip

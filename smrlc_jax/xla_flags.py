@@ -31,6 +31,7 @@ without it (tests/test_xla_flags.py).
 from __future__ import annotations
 
 import os
+import sys
 
 THRESHOLD_KEY = "xla_cpu_small_while_loop_byte_threshold"
 THRESHOLD = 1 << 40  # bytes: every loop of a simulation qualifies
@@ -41,7 +42,10 @@ _status: str | None = None
 
 
 def backends_initialised() -> bool:
-    """Whether JAX has started a backend (after which XLA_FLAGS is no longer read)."""
+    """Whether JAX has started a backend (after which XLA_FLAGS is no longer read). False without
+    importing JAX when it is not imported yet (no backend can have started)."""
+    if "jax" not in sys.modules:
+        return False
     try:
         from jax._src import xla_bridge
 
