@@ -118,7 +118,9 @@ def format_table(rec: dict) -> str:
     head += [
         f"max|e_{n}| [{'mrad' if u == 'rad' else 'mm'}]" for n, u in zip(names, units, strict=True)
     ]
-    head += [f"max|u_{n}|" for n in names]
+    head += [
+        f"max|u_{n}| [{'N·m' if u == 'rad' else 'N'}]" for n, u in zip(names, units, strict=True)
+    ]
     lines = ["  ".join(f"{h:>14}" for h in head)]
     for p in range(rec["periods"]):
         row = [pp["max_abs_error"][p], pp["max_abs_torque"][p]]
@@ -134,6 +136,86 @@ def format_table(rec: dict) -> str:
     return "\n".join(lines)
 
 
+def default_out(cfg) -> Path:
+    """results/simulate/<name>_<what varies>.json: the controller, then the learning law
+    (smrlc), the reaching law (smc, smrlc), the SMC scaling (smc) and the dtype unless float32,
+    so that runs that differ in any of them get different files."""
+    exp = cfg.experiment
+    parts = [cfg.name, exp.controller]
+    if exp.controller == "smrlc":
+        parts.append(exp.learning.law)
+    if exp.controller in choices.APPLIES_TO["--reaching"]:
+        parts.append(exp.reaching)
+    if exp.controller == "smc":
+        parts.append(exp.smc_scaling)
+    if exp.dtype != "float32":
+        parts.append(exp.dtype)
+    return Path("results/simulate") / ("_".join(parts) + ".json")
+
+
+def check_applicable(args, controller: str) -> None:
+    """``UsageError`` naming every option given that ``controller`` does not use."""
+    given = {
+        "--learning": getattr(args, "learning", None),
+        "--reaching": getattr(args, "reaching", None),
+        "--smc-scaling": getattr(args, "smc_scaling", None),
+    }
+    wrong = choices.inapplicable(controller, given)
+    if wrong:
+        raise UsageError(
+            f"the controller is {controller}, which does not use: {'; '.join(wrong)}. "
+            "Drop these options or choose another --controller"
+        )
+
+
+TRACE_FIGURE_LIMIT = 512 * 2**20
+"""Bytes of full-rate trace (P × S × n × 5 signals) that ``simulate`` keeps for its e, s, u
+figures; above it only the per-period figure is drawn (the trace is not recorded)."""
+
+
+def _figure_files(out: Path, traced: bool) -> list[Path]:
+    tags = ["error", *(("period_first", "period_last") if traced else ())]
+    return [out.with_name(f"{out.stem}_{t}.png") for t in tags]
+
+
+def _figure_plan(args, exp, out: Path):
+    """The Experiment to run for ``simulate``'s figures: with ``trace`` on when the figures are
+    wanted and the trace fits ``TRACE_FIGURE_LIMIT`` (else a note on stderr). Refuses to
+    replace existing figure files without --force, before any compute."""
+    import dataclasses
+
+    import numpy as np
+
+    from smrlc_jax.results import check_writable
+    from smrlc_jax.trajectory import steps_per_period
+
+    if getattr(args, "no_figures", False):
+        return exp
+    S = steps_per_period(exp.T, exp.dt)
+    nbytes = exp.periods * S * exp.plant.n_dof * 5 * np.dtype(exp.dtype).itemsize
+    traced = nbytes <= TRACE_FIGURE_LIMIT
+    if not traced:
+        print(
+            f"smrlc simulate: note: no e, s, u figures: their full-rate trace would take "
+            f"{nbytes / 2**20:.0f} MiB ({exp.periods} periods × {S} steps × {exp.plant.n_dof} "
+            f"joints × 5 signals, over the {TRACE_FIGURE_LIMIT // 2**20} MiB kept for figures); "
+            "the per-period figure is still drawn",
+            file=sys.stderr,
+        )
+    for f in _figure_files(out, traced):
+        check_writable(f, force=args.force)
+    return dataclasses.replace(exp, trace=True) if traced else exp
+
+
+def _write_figures(args, rec: dict, res, out: Path) -> None:
+    if getattr(args, "no_figures", False):
+        return
+    from smrlc_jax import plots
+
+    paths = plots.simulate_figures(rec, res.trace, out)
+    print(f"wrote {', '.join(str(p) for p in paths)}")
+
+
 def cmd_simulate(args) -> int:
     import jax
 
@@ -142,8 +224,10 @@ def cmd_simulate(args) -> int:
 
     cfg = load_config(args)
     exp = cfg.experiment
-    out = Path(args.out or f"results/simulate/{cfg.name}_{exp.controller}.json")
+    check_applicable(args, exp.controller)
+    out = Path(args.out or default_out(cfg))
     check_writable(out, force=args.force)
+    exp = _figure_plan(args, exp, out)
     key = jax.random.key(cfg.seed)
     t0 = time.perf_counter()
     res = jax.block_until_ready(
@@ -157,6 +241,7 @@ def cmd_simulate(args) -> int:
     print(format_table(rec))
     write_json(out, rec)
     print(f"wrote {out} ({wall:.1f} s, compile included)")
+    _write_figures(args, rec, res, out)
     return 0
 
 

@@ -84,8 +84,24 @@ def _jsonable(x):
     return x
 
 
+def current_umask() -> int:
+    """The process's umask, read without changing it where the OS tells it (Linux's
+    /proc/self/status); elsewhere set and restored at once."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split(":", 1)[1].strip(), 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def write_atomic(path: str | Path, data: bytes | str) -> Path:
-    """Write a file via a temporary file in the same folder and an atomic rename."""
+    """Write a file via a temporary file in the same folder and an atomic rename. The file gets
+    the permissions a plain ``open(path, "w")`` would (0o666 less the umask), not the temporary
+    file's private 0o600."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -93,6 +109,7 @@ def write_atomic(path: str | Path, data: bytes | str) -> Path:
         with os.fdopen(fd, "wb") as f:
             f.write(data.encode() if isinstance(data, str) else data)
             f.flush()
+            os.fchmod(f.fileno(), 0o666 & ~current_umask())
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
