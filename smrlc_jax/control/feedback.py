@@ -14,7 +14,7 @@ SMC_SCALINGS = ("literal", "normalized")
 
 
 def pd(gains, e, e_dot):
-    """u = −K(ė + Λe) (THEORY §3: the SMRLC feedback without integral, switching or learning)."""
+    """u = −K(ė + Λe) (docs/theory.md §3: the SMRLC feedback without integral, switching or learning)."""
     return -gains.K * (e_dot + gains.Lambda * e)
 
 
@@ -28,7 +28,7 @@ def smc(plant, nominal, gains, q, qd, s, e, e_dot, qdd_d, reaching: str, scaling
 
     ``literal``: u = M̂(q){−Q sgn s − K s − Λė − Γe + q̈_d} + Ĉ q̇ + Ĝ + f̂ (the gains act as
     accelerations, i.e. are multiplied by the inertia). ``normalized``: the reaching terms act
-    as torques, u = −Q sgn s − K s + M̂(q){−Λė − Γe + q̈_d} + Ĉ q̇ + Ĝ + f̂ (THEORY §3).
+    as torques, u = −Q sgn s − K s + M̂(q){−Λė − Γe + q̈_d} + Ĉ q̇ + Ĝ + f̂ (docs/theory.md §3).
     q, q̇: measured state (n,); qdd_d: q̈_d at this step (n,).
     """
     reach = reaching_law(s, gains.Q, gains.delta, reaching) + gains.K * s

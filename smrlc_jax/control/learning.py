@@ -4,7 +4,7 @@ Every law keeps coefficients Ĉ of shape (M, n) and, at learning instant k̄ (ti
 1. updates Ĉ_i ← Ĉ_i − K_L ⊙ U[k̄, i] · S with S = Σ_{j=k−a+1..k} s(j)Δt (Eq. 45), then
 2. synthesises ŵ_d(k̄) = Σ_i W[k̄, i] Ĉ_i (Eq. 43 with Eq. 44 substituted), held for a steps.
 
-Laws (THEORY §4):
+Laws (docs/theory.md §4):
 - ``nodal`` (default): the paper's method with the coefficients read as nodal values of Î
   (Eqs. 13-14, 43-45); U[k̄, i] = K(t̄, τ_i), W[k̄, i] = Σ_l K(t̄, τ_l) Φ_i(τ_l) aΔt.
 - ``messner``: the integral-transform law (Eqs. 11-12) with Î on the learning grid τ_l;

@@ -1,10 +1,10 @@
-"""The paper's three-axis R-θ-Z direct-drive robot (Sec. 3, Eqs. 37-39; THEORY §1).
+"""The paper's three-axis R-θ-Z direct-drive robot (Sec. 3, Eqs. 37-39; docs/theory.md §1).
 
 q = (θ, R, Z) in (rad, m, m). Kinetic energy ½J(R)θ̇² + ½(M3+M4)Ṙ² + ½(M4 + m_z)Ż² with
 J(R) = I1 + I2 + (M3+M4)R²; potential M4 g Z. ``m_z_extra`` is an optional reflected
 ball-screw inertia on Z (kg), zero by default.
 
-The paper gives no masses, inertias or friction: the defaults are THEORY §1's assumptions
+The paper gives no masses, inertias or friction: the defaults are docs/theory.md §1's assumptions
 (``data/experiments/rtz_circle.toml`` repeats them with their sources).
 """
 
@@ -40,7 +40,7 @@ class RTZParams(NamedTuple):
 
 
 def default_params() -> RTZParams:
-    """THEORY §1 defaults (assumptions; the paper gives no values)."""
+    """docs/theory.md §1 defaults (assumptions; the paper gives no values)."""
     return RTZParams(
         I1=jnp.asarray(0.1),
         I2=jnp.asarray(0.3),
@@ -67,7 +67,7 @@ def mass_matrix(p: RTZParams, q):
 
 
 def coriolis(p: RTZParams, q, qd):
-    """Christoffel C(q, q̇) (Eq. 16, THEORY §1); C q̇ = [2 m34 R Ṙ θ̇, −m34 R θ̇², 0]."""
+    """Christoffel C(q, q̇) (Eq. 16, docs/theory.md §1); C q̇ = [2 m34 R Ṙ θ̇, −m34 R θ̇², 0]."""
     m34 = p.M3 + p.M4
     R = q[1]
     th_d, R_d = qd[0], qd[1]
@@ -107,7 +107,7 @@ def forward_kinematics(q):
 
 
 def inverse_kinematics(x):
-    """θ = atan2(y, x), R = √(x² + y²), Z = z (THEORY §2)."""
+    """θ = atan2(y, x), R = √(x² + y²), Z = z (docs/theory.md §2)."""
     return jnp.stack([jnp.arctan2(x[1], x[0]), jnp.sqrt(x[0] ** 2 + x[1] ** 2), x[2]])
 
 
