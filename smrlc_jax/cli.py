@@ -260,6 +260,10 @@ PLUGINS: dict[str, tuple[str, str]] = {
         "tune gains by gradient descent (optax) against the simulated error or the bound",
     ),
     "show": ("smrlc_jax.cli_show", "print a results file's table again"),
+    "compare": (
+        "smrlc_jax.cli_compare",
+        "overlay simulate results' per-period errors and print their differences",
+    ),
 }
 """Subcommands defined in other modules: name -> (module with add_arguments(p) and run(args), help)."""
 
