@@ -9,7 +9,7 @@ This module implements ``docs/closed_loop.md`` step by step, independently of ``
 Clarity over speed: the learning tables are built from their definitions, the learning update
 touches every coefficient, and the closed loop is one Python iteration per inner step.
 
-Conventions (Liu & Lee 2000; ``THEORY.md`` §1, §3, §4): q = (θ, R, Z); e = q_m − q_d;
+Conventions (Liu & Lee 2000; ``docs/theory.md`` §1, §3, §4): q = (θ, R, Z); e = q_m − q_d;
 s = ė + Λe + Γξ (Eq. 46); all gains are diagonals stored as 3-vectors; float64 throughout.
 
 Places where ``docs/closed_loop.md`` leaves a choice, and the reading taken here:
@@ -141,7 +141,7 @@ def learning_tables(law, T, dt, a, N, kernel_slope, shape="hat", n_fourier=10):
 
 
 # ---------------------------------------------------------------------------------------------
-# The R-θ-Z robot (Eqs. 1, 16, 37-39; THEORY §1). Arrays (..., 3): one state or a batch.
+# The R-θ-Z robot (Eqs. 1, 16, 37-39; docs/theory.md §1). Arrays (..., 3): one state or a batch.
 # ---------------------------------------------------------------------------------------------
 
 
@@ -546,7 +546,8 @@ def _main(periods=3):
     T, dt, a, N, slope, substeps = 10.0, 1e-3, 5, 100, 2.0, 4
     ref = cosine_reference(T, dt)
     plant = DEFAULT_PARAMS
-    # The SMC's model must differ from the plant (THEORY §3): 10 % light masses, half the friction.
+    # The SMC's model must differ from the plant (docs/theory.md §3): 10 % light masses, half
+    # the friction.
     nominal = {**plant, "M3": 2.7, "M4": 3.6, "b": 0.5 * plant["b"], "Fc": 0.5 * plant["Fc"]}
     nodal = learning_tables("nodal", T, dt, a, N, slope)
     common = dict(periods=periods, dt=dt, a=a, substeps=substeps)

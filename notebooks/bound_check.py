@@ -16,7 +16,7 @@
 # %% [markdown]
 # # Bound check: the theorem of Sec. 2.3 against simulation
 #
-# The paper's theorem bounds the ultimate tracking error by √(ε/2γ) (Eqs. 28-35). THEORY §5
+# The paper's theorem bounds the ultimate tracking error by √(ε/2γ) (Eqs. 28-35). docs/theory.md §5
 # names its problems and `smrlc_jax.theorem` computes three readings: `paper` (the printed
 # algebra), `typofix` (typos fixed, sign errors kept, so still not a proof) and `sound` (a valid
 # proof with a ∫e term in the Lyapunov function). This notebook puts them next to the
@@ -198,7 +198,7 @@ for mult in (1, 2, 4, 8, 16):
 
 # %% [markdown]
 # A Condition 3 that does hold on the box and gives the theorem something to work with: L1 and
-# L2 held at 0.1 (THEORY §5's example values) and L0 fitted so that the envelope still holds
+# L2 held at 0.1 (docs/theory.md §5's example values) and L0 fitted so that the envelope still holds
 # on every sampled state. L0 then carries the whole of ‖d‖ on the box.
 
 # %%
@@ -529,7 +529,7 @@ print(json.dumps(summary, indent=1))
 #   itself leaves the box, so the fit no longer covers those states).
 # - **The printed rate does not hold.** The paper and typofix readings give γ = 4.8 and
 #   6.9 s⁻¹ (7.1 with σ_S chosen for the rate), but the simulated transient decays at
-#   1.03 s⁻¹, the slow sliding pole (1.036 s⁻¹), as THEORY §5 predicts: at t = 3 s the
+#   1.03 s⁻¹, the slow sliding pole (1.036 s⁻¹), as docs/theory.md §5 predicts: at t = 3 s the
 #   printed rates would have shrunk it by 10⁻⁶ and 10⁻⁹, the simulation by 0.05. The sound γ
 #   (0.22 s⁻¹; 0.91 s⁻¹ with c and σ_S chosen for the rate) stays below the pole, as a valid
 #   rate must.

@@ -22,7 +22,7 @@
 #
 # 1. against the **simulated loss**: the last-period RMS tracking error, averaged over a
 #    Monte-Carlo batch of robots whose friction varies by ±10 %;
-# 2. against the theorem's **ultimate bound** (`sound` convention, THEORY §5).
+# 2. against the theorem's **ultimate bound** (`sound` convention, docs/theory.md §5).
 #
 # Both are checked on a **held-out** batch: samples of the same distribution that the tune
 # never saw, simulated with the experiment's own law (the exact sgn of Eq. 20).
@@ -173,7 +173,7 @@ per_period_plot(
 # %% [markdown]
 # ## 2. Against the bound
 #
-# The `sound` ultimate bound with THEORY §5's example Condition-3 constants (L0 = 2,
+# The `sound` ultimate bound with docs/theory.md §5's example Condition-3 constants (L0 = 2,
 # L1 = L2 = 0.1, λ_max(M) = 5). K_L does not enter the bound. With the sign law,
 # ε = max(0, L0 − q_m)²/(2k_m) vanishes once min Q ≥ L0, so Q is boxed below L0.
 

@@ -17,7 +17,7 @@ def periodic_distance(t, tau, T):
 def kernel(t, tau, T, slope):
     """Piecewise-linear periodic kernel K(t, τ) = max(0, 1 − m·d_T(t, τ)) (Eqs. 40-42).
 
-    Eq. 40's third branch is printed with +T; read as −T (THEORY §4) it is this function.
+    Eq. 40's third branch is printed with +T; read as −T (docs/theory.md §4) it is this function.
     Its support (the paper's span s) is 2/m: with m = 2 the span is 1 s; ∫K dτ = s/2,
     ∫K² dτ = s/3, and 0 ≤ K ≤ 1.
     """

@@ -1,4 +1,4 @@
-"""The paper's experimental claims (THEORY §6) as pure functions of simulation results.
+"""The paper's experimental claims (docs/theory.md §6) as pure functions of simulation results.
 
 Liu & Lee (2000) state their experimental results in words, with one hard number (the square's
 ±1.5 mm). Each ``claim_*`` function below reads one claim as a numerical criterion on NumPy
@@ -439,7 +439,7 @@ def _ok(runs: Mapping[str, RunData]) -> bool:
 
 
 def evaluate(runs: Mapping[str, Mapping[str, RunData]], paper: Mapping) -> list[dict]:
-    """Every claim of THEORY §6 on the runs of a reproduction.
+    """Every claim of docs/theory.md §6 on the runs of a reproduction.
 
     runs: {trajectory: {run: RunData}} with trajectories 'circle' and 'square' and runs
     'smrlc', 'smrlc_boundary', 'smc_literal', 'smc_normalized', 'pd'; paper: the parsed

@@ -41,8 +41,8 @@ def add_arguments(p) -> None:
         "--convention",
         choices=["paper", "typofix", "sound"],
         default="sound",
-        help="reading of the proof (THEORY §5): the printed algebra, typos fixed, or a valid "
-        "proof (default sound)",
+        help="reading of the proof (docs/theory.md §5): the printed algebra, typos fixed, or a "
+        "valid proof (default sound)",
     )
     for dest, (name, flag) in GAIN_FLAGS.items():
         p.add_argument(

@@ -3,7 +3,7 @@
 Runs the circle and the square (``data/reproduce.toml`` names their experiment files) with
 SMRLC (sgn, and the boundary layer of Eq. 36), the literal and the torque-normalised SMC, and
 PD; draws the figures that correspond to the paper's Figs. 8-14 and a per-period max-error plot;
-evaluates the claims of THEORY §6 (``smrlc_jax.claims``); writes ``claims.json``,
+evaluates the claims of docs/theory.md §6 (``smrlc_jax.claims``); writes ``claims.json``,
 ``claims.md``, ``summary.json`` and ``figures/*.png`` into the output folder.
 
 ``--sensitivity`` re-runs everything with each group of assumed parameters (friction, masses,

@@ -483,8 +483,20 @@ def _plots(cfg, summary, batches, out: Path) -> None:
         else None
     )
     norm = sweep.joint_error_norm(b)[keep, -1]
+    last = np.asarray(b.metrics.max_abs_error, np.float64)[keep, -1]  # (kept samples, n)
+    per_joint = [
+        (name, unit, last[:, j])
+        for j, (name, unit) in enumerate(
+            zip(summary["joint_names"], summary["joint_units"], strict=True)
+        )
+    ]
     fig = plots_sweep.histogram(
-        ee, norm, n_diverged=int(b.diverged.sum()), bound=point["bound"], title=title
+        ee,
+        norm,
+        n_diverged=int(b.diverged.sum()),
+        bound=point["bound"],
+        title=title,
+        per_joint=per_joint,
     )
     plots_sweep.save(fig, out / "histogram.png")
     fig = plots_sweep.heatmap(summary)
@@ -494,8 +506,12 @@ def _plots(cfg, summary, batches, out: Path) -> None:
 
 def _table(summary: dict) -> str:
     key = "ee_max_error_mm" if "ee_max_error_mm" in summary["points"][0] else "joint_error_norm"
-    unit = "mm" if key == "ee_max_error_mm" else "(rad, m)"
-    head = f"{'grid point':>36}  {'diverged':>9}  last period {key} {unit}: p50 / p95 / max"
+    what = (
+        "end-effector max error [mm]"
+        if key == "ee_max_error_mm"
+        else "‖max|e_i|‖₂ over joints [rad and m added as numbers]"
+    )
+    head = f"{'grid point':>36}  {'diverged':>9}  last-period {what}: p50 / p95 / max"
     lines = [head]
     for p in summary["points"]:
         name = ", ".join(f"{k}={v:g}" for k, v in p["scales"].items()) or "as configured"

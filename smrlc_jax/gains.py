@@ -5,7 +5,7 @@ All gains are diagonal matrices stored as their diagonals, one entry per joint, 
 - ``Lambda`` (1/s) and ``Gamma`` (1/s^2): the sliding surface s = ė + Λe + Γ∫e dt (Eq. 2, 19, 46).
 - ``K`` (N·m·s/rad or N·s/m per unit of s) and ``Q`` (N·m or N): the reaching law of Eq. 3 as
   it enters the SMRLC torque u = ŵ_d − Q sgn(s) − K s (Eq. 20). In the model-based SMC (Eq. 5)
-  the same numbers are multiplied by the nominal inertia (THEORY §3).
+  the same numbers are multiplied by the nominal inertia (docs/theory.md §3).
 - ``K_L``: the learning gain of Eqs. 8, 12, 14 and 45.
 - ``delta``: the boundary-layer width of s_δ = s/(|s| + δ) (Eq. 36), in the units of s.
 

@@ -105,22 +105,35 @@ def histogram(
     bound: dict | None = None,
     bins: int = 40,
     title: str = "",
+    per_joint=(),
 ) -> Figure:
-    """Last-period histograms: end-effector max error (mm) and the joint-error norm with the
-    theorem's ultimate bound (``sweep.theorem_bound``) drawn where it exists.
+    """Last-period histograms: end-effector max error (mm), each joint's max |e| in its own unit
+    (mrad or mm), and the joint-error norm with the theorem's ultimate bound
+    (``sweep.theorem_bound``) drawn where it exists.
 
-    ee_mm, norm: (n,) values of the samples that did not diverge; n_diverged: the others.
+    ee_mm, norm: (n,) values of the samples that did not diverge; n_diverged: the others;
+    per_joint: [(joint name, 'rad' | 'm', (n,) max_t |e| of the same samples in that unit)].
+    The norm adds rad and m as plain numbers (the measure the theorem's bound is stated in), and
+    its axis says so.
     """
-    panels = (
-        [("end effector max error, last period [mm]", ee_mm)] if ee_mm is not None else []
-    ) + [("‖max_t |e_i|‖₂ over joints, last period (rad, m)", norm)]
-    fig = Figure(figsize=(7, 2.6 * len(panels)), layout="constrained")
+    panels = [("end effector max error, last period [mm]", ee_mm)] if ee_mm is not None else []
+    for name, unit, v in per_joint:
+        f, shown = _scale(unit)
+        panels.append((f"max_t |e_{name}|, last period [{shown}]", f * np.asarray(v, float)))
+    panels.append(
+        (
+            "‖(max_t |e_1|, …, max_t |e_n|)‖₂, last period [rad and m mixed, as the bound]",
+            norm,
+        )
+    )
+    fig = Figure(figsize=(7, 2.2 * len(panels)), layout="constrained")
     axes = fig.subplots(len(panels), 1, squeeze=False)[:, 0]
     for ax, (label, v) in zip(axes, panels, strict=True):
         v = np.asarray(v, dtype=float)
         ax.hist(v, bins=bins, color="C0", alpha=0.8)
         ax.set_xlabel(label)
         ax.set_ylabel("samples")
+        ax.yaxis.get_major_locator().set_params(integer=True)
         ax.set_title(f"n = {v.size}, diverged = {n_diverged} (left out)", fontsize=8, loc="right")
         ax.grid(True, alpha=0.3)
     ax = axes[-1]

@@ -1,6 +1,6 @@
 """The stability theorem of Sec. 2.3 (Eqs. 22-35): R, σ_d σ_τ σ_β, γ, ε and the error bounds.
 
-Three readings of the proof (THEORY §5), chosen by ``convention=``:
+Three readings of the proof (docs/theory.md §5), chosen by ``convention=``:
 
 - ``"paper"``: the printed algebra, literally: R with λ_max(K)L1 in R(1,2), +σ_S λ_min(Γ)/2 in
   R(2,3), λ_max(Γ) in R(3,3), ε = (L0 − q_m)²/(2k_m) and the bound √(ε/2γ) (Eqs. 28-35).
@@ -214,7 +214,7 @@ def _gamma_printed(R, lambda_max_M, sigma):
 
 
 def _R_sound(ev: _Eig, inputs: BoundInputs, sigma, c, r11):
-    """R_S of THEORY §5: V̇_S ≤ −xᵀR_S x + ε for x = (‖s‖, ‖e‖, ‖ξ‖)."""
+    """R_S of docs/theory.md §5: V̇_S ≤ −xᵀR_S x + ε for x = (‖s‖, ‖e‖, ‖ξ‖)."""
     L1, L2 = inputs.L1, inputs.L2
     return _sym(
         (
@@ -462,7 +462,8 @@ def lyapunov_paper(s, e, M, sigma_s) -> jnp.ndarray:
 
 
 def lyapunov_sound(s, e, xi, M, gains: Gains, sigma_s, c) -> jnp.ndarray:
-    """V_S = ½sᵀMs + σ_S W, W = ½‖e + cξ‖² + ½ξᵀ(Γ + cΛ − c²I)ξ (THEORY §5) along a trace.
+    """V_S = ½sᵀMs + σ_S W, W = ½‖e + cξ‖² + ½ξᵀ(Γ + cΛ − c²I)ξ (docs/theory.md §5), along a
+    trace.
 
     s, e, xi (= ∫e dt): (T, n); M: (T, n, n); gains: ``Gains`` (n,) each; returns (T,).
     """

@@ -1,4 +1,4 @@
-"""T-periodic reference trajectories (Sec. 3.1, THEORY §2) and their joint-space tables.
+"""T-periodic reference trajectories (Sec. 3.1, docs/theory.md §2) and their joint-space tables.
 
 A path is a frozen dataclass (hashable: it is static structure of an experiment). Cartesian
 paths are mapped to joints by the plant's inverse kinematics; velocities and accelerations come
@@ -60,7 +60,7 @@ def _embed(center, plane, u, v):
 
 @dataclass(frozen=True)
 class Circle:
-    """Spatial circle (THEORY §2): radius (m) in a coordinate plane through ``center``,
+    """Spatial circle (docs/theory.md §2): radius (m) in a coordinate plane through ``center``,
     traversed once per period T with a trapezoidal speed profile of top speed v_max (m/s),
     starting and ending at rest at the point of angle 0 (centre + radius along the plane's
     first axis)."""

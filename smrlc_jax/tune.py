@@ -566,7 +566,7 @@ def simulated_loss(spec: SimLoss, obs: Observation):
 
 @dataclass(frozen=True)
 class BoundLoss:
-    """The theorem's ultimate bound, convention ``sound`` (THEORY §5), divided by ``unit``.
+    """The theorem's ultimate bound, convention ``sound`` (docs/theory.md §5), divided by ``unit``.
 
     L0, L1, L2: Condition 3 (‖d‖ ≤ L0 + L1‖ė‖ + L2‖e‖); lambda_max_M: λ_max(M) over the path.
     Defaults are THEORY §5's example values (L0 = 2, L1 = L2 = 0.1, λ_max(M) = 5), not a fit to
@@ -618,9 +618,9 @@ def feasibility_margin(gains: Gains, inputs: theorem.BoundInputs, n_grid: int = 
     """max over a (c, σ_S) grid of λ_min(S R_S S), S = diag(D)^(−1/2) (1/s): > 0 iff some grid
     point makes R_S positive definite (the ``sound`` theorem applies); ≤ 0 says how far not.
 
-    D is THEORY §5's V_S ≤ ½xᵀDx matrix; its diagonal (λ_max(M), σ_S, σ_S(λ_max(Γ) +
-    cλ_max(Λ))) does not depend on R_S, so the measure grows whenever R_S does (in the
-    positive-semidefinite order), and where it is positive it is within a constant factor of
+    D is the V_S ≤ ½xᵀDx matrix of docs/theory.md §5.4; its diagonal (λ_max(M), σ_S,
+    σ_S(λ_max(Γ) + cλ_max(Λ))) does not depend on R_S, so the measure grows whenever R_S does
+    (in the positive-semidefinite order), and where it is positive it is within a constant factor of
     the theorem's rate γ. The grid is the theorem's own (c = λ_min(Λ)·logistic(w),
     w ∈ [−9, 9]; σ_S = k_m λ_min(Λ)·10^v, v ∈ [−8, 4], or the given σ_S).
     """

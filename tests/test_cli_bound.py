@@ -17,7 +17,7 @@ from smrlc_jax.gains import Gains
 pytest.importorskip("scipy")
 
 FIT = ["--times", "60", "--samples", "4"]  # a small fit: 240 states
-THEORY_INPUTS = ["--L0", "2", "--L1", "0.1", "--L2", "0.1", "--lambda-max-M", "5"]
+EXAMPLE_INPUTS = ["--L0", "2", "--L1", "0.1", "--L2", "0.1", "--lambda-max-M", "5"]
 KEYS = {
     "convention", "R", "R_positive_definite", "sigma_d", "sigma_tau", "sigma_beta", "gamma",
     "epsilon", "ultimate_bound", "inputs", "sigma_s", "fitted", "fit", "note",
@@ -56,7 +56,7 @@ def test_json_fitted_default_config_gives_no_bound(capsys, convention):
         assert rep["inputs"][k]["source"] == "config"
     assert rep["inputs"]["K"]["value"] == [100.0, 350.0, 380.0]
     assert rep["fit"]["n_samples"] == 240 and rep["fit"]["method"] == "lp"
-    assert rep["R"][0][0] < 0  # λ_min(K)/2 − L1 (THEORY §5: no bound for the paper's gains)
+    assert rep["R"][0][0] < 0  # λ_min(K)/2 − L1: no bound (docs/theory.md §5.3)
     assert ("c" in rep and "rho" in rep) == (convention == "sound")
 
 
@@ -69,7 +69,7 @@ def test_human_output_says_fitted_and_no_bound(capsys):
 
 @pytest.mark.parametrize("convention", ["sound", "typofix", "paper"])
 def test_given_inputs_match_the_theorem_module(capsys, convention):
-    rep = _json(capsys, "--convention", convention, *THEORY_INPUTS)
+    rep = _json(capsys, "--convention", convention, *EXAMPLE_INPUTS)
     ref = _bound(convention, 2.0, 0.1, 0.1, 5.0)
     assert rep["fit"] is None and rep["fitted"] == [] and rep["box_check"] is None
     for k in ("L0", "L1", "L2", "lambda_max_M"):
@@ -80,7 +80,7 @@ def test_given_inputs_match_the_theorem_module(capsys, convention):
         assert rep[k] == pytest.approx(ref[k], rel=1e-12)
     np.testing.assert_allclose(rep["R"], ref["R"], rtol=1e-12)
     if convention == "sound":
-        assert rep["ultimate_bound"] == pytest.approx(3.1e-3, rel=0.1)  # THEORY §5: about 3 mm
+        assert rep["ultimate_bound"] == pytest.approx(3.1e-3, rel=0.1)  # docs/theory.md §5.3
         assert 0 < rep["gamma"] < SLOW_POLE
         assert {"c", "rho"} <= set(rep) and rep["inputs"]["c"]["source"] == "optimised"
     else:
@@ -89,7 +89,7 @@ def test_given_inputs_match_the_theorem_module(capsys, convention):
 
 
 def test_sigma_s_and_gains_given(capsys):
-    rep = _json(capsys, *THEORY_INPUTS, "--sigma-s", "100", "--K", "200", "--Q", "1,2,3")
+    rep = _json(capsys, *EXAMPLE_INPUTS, "--sigma-s", "100", "--K", "200", "--Q", "1,2,3")
     assert rep["sigma_s"] == 100 and rep["inputs"]["sigma_s"]["source"] == "given"
     assert rep["inputs"]["K"] == {"value": [200.0, 200.0, 200.0], "source": "given"}
     assert rep["inputs"]["Q"] == {"value": [1.0, 2.0, 3.0], "source": "given"}
@@ -128,8 +128,8 @@ def test_boundary_layer_offset_enters_epsilon(capsys, tmp_path):
     text = config.DEFAULT_CONFIG.read_text().replace('reaching = "sign"', 'reaching = "boundary"')
     path = tmp_path / "boundary.toml"
     path.write_text(text)
-    sign = _json(capsys, *THEORY_INPUTS, "--convention", "typofix")
-    layer = _json(capsys, *THEORY_INPUTS, "--convention", "typofix", "--config", str(path))
+    sign = _json(capsys, *EXAMPLE_INPUTS, "--convention", "typofix")
+    layer = _json(capsys, *EXAMPLE_INPUTS, "--convention", "typofix", "--config", str(path))
     assert layer["inputs"]["layer_offset"]["value"] == pytest.approx(0.03)  # Σ q_i δ_i
     assert layer["epsilon"] == pytest.approx(sign["epsilon"] + 0.03)
     assert layer["inputs"]["delta"]["value"] == [0.01, 0.01, 0.01]
@@ -170,7 +170,7 @@ def test_option_like_value_is_an_argparse_error(capsys):
 
 def test_console_script_exit_codes():
     cmd = [sys.executable, "-m", "smrlc_jax", "bound"]
-    ok = subprocess.run([*cmd, *THEORY_INPUTS, "--json"], capture_output=True, text=True)
+    ok = subprocess.run([*cmd, *EXAMPLE_INPUTS, "--json"], capture_output=True, text=True)
     assert ok.returncode == 0, ok.stderr
     assert json.loads(ok.stdout)["ultimate_bound"] == pytest.approx(3.1e-3, rel=0.1)
     bad = subprocess.run([*cmd, "--L1", "-1"], capture_output=True, text=True)

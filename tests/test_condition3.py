@@ -1,4 +1,5 @@
-"""Tests of smrlc_jax.condition3: Condition 3 and λ_max(M) fitted from a plant (THEORY §5)."""
+"""Tests of smrlc_jax.condition3: Condition 3 and λ_max(M) fitted from a plant
+(docs/theory.md §5.6)."""
 
 from __future__ import annotations
 
@@ -147,7 +148,7 @@ def test_fit_from_config_holds_on_its_samples_and_mostly_on_fresh_ones(rtz):
     chk = c3.envelope_check(plant, params, ref, cfg.gains, fit, sampling=c3.Sampling(200, 8, 7))
     # few samples (960): fresh states may exceed it by tens of % (16 000 by default: ~1 %)
     assert chk.fraction_exceeded < 0.02 and chk.worst_ratio < 1.5
-    # the paper's gains give no bound with this honest d: L1 > λ_min(K)/2 (THEORY §5)
+    # the paper's gains give no bound with this honest d: L1 > λ_min(K)/2 (docs/theory.md §5.3)
     assert fit.L1 > float(np.min(cfg.gains.K)) / 2
 
 

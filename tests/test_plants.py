@@ -103,7 +103,7 @@ def test_vec_and_unrolled_sum_derivatives_equal_stack_and_sum():
 
 
 def test_rtz_coriolis_vector_matches_theory():
-    """C q̇ = [2 m34 R Ṙ θ̇, −m34 R θ̇², 0] (THEORY §1), float32 rtol 1e-6."""
+    """C q̇ = [2 m34 R Ṙ θ̇, −m34 R θ̇², 0] (docs/theory.md §1), float32 rtol 1e-6."""
     p = RTZ.default_params()
     q = jnp.array([0.3, 0.4, 0.1])
     qd = jnp.array([0.7, -0.2, 0.5])
@@ -128,7 +128,8 @@ def test_condition2_skew_symmetry(name):
 
 
 def test_non_christoffel_coriolis_breaks_skew_symmetry():
-    """A C with the same C q̇ but other entries is not skew (THEORY §1): the check can fail."""
+    """A C with the same C q̇ but other entries is not skew (docs/theory.md §1): the check can
+    fail."""
     p = RTZ.default_params()
     q, qd = jnp.array([0.1, 0.4, 0.0]), jnp.array([0.8, 0.3, 0.0])
     m34, R = 7.0, 0.4

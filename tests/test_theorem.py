@@ -1,4 +1,5 @@
-"""Tests of smrlc_jax.theorem: the bound of Sec. 2.3 in its three conventions (THEORY §5)."""
+"""Tests of smrlc_jax.theorem: the bound of Sec. 2.3 in its three conventions
+(docs/theory.md §5)."""
 
 from __future__ import annotations
 
@@ -101,7 +102,7 @@ def test_hand_one_dof_sound():
 
 
 def test_paper_gains_in_each_convention():
-    """THEORY §5: sound ≈ 3 mm below the 1.036 1/s cap; printed 1-4 cm with γ far above it."""
+    """docs/theory.md §5.3: sound ≈ 3 mm below the 1.036 1/s cap; printed 1-4 cm, γ far above."""
     gains = make_gains(3, **PAPER)
     eps = (2.0 - 1.0) ** 2 / (2 * 100.0)  # (L0 − q_m)²/(2k_m) = 0.005
     results = {conv: bound(gains, PAPER_INPUTS, conv) for conv in CONVENTIONS}

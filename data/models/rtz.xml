@@ -1,4 +1,4 @@
-<!-- The paper's R-θ-Z direct-drive robot (Liu & Lee 2000, Sec. 3; THEORY §1) for the MJX plant.
+<!-- The paper's R-θ-Z direct-drive robot (Liu & Lee 2000, Sec. 3; docs/theory.md §1) for the MJX plant.
      Same masses and inertias as the analytic default (smrlc_jax/plants/rtz.py, ASSUMPTIONS: the
      paper gives none): J(R) = I1 + I2 + (M3 + M4) R², R-axis mass M3 + M4, Z-axis mass M4.
      q = (theta, R, Z) in (rad, m, m). data/models/README.md lists every value and its source. -->
