@@ -27,13 +27,17 @@ from smrlc_jax.control.learning import (
     dense_layout,
     layout,
     tables,
+    update_coefficients,
 )
-from smrlc_jax.control.sliding import REACHING, sliding_surface
+from smrlc_jax.control.sliding import REACHING
 from smrlc_jax.disturbance import NO_DISTURBANCE, Disturbance
 from smrlc_jax.gains import Gains
+from smrlc_jax.noise import MEASUREMENT, TORQUE, key_words, normal_block
 from smrlc_jax.plants.base import Plant, unrolled_sum
 from smrlc_jax.plants.integrate import INTEGRATORS
-from smrlc_jax.plants.integrate import step as plant_step
+from smrlc_jax.step import Acc as _Acc
+from smrlc_jax.step import Carry as _Carry
+from smrlc_jax.step import Inputs, Loop, measure, step
 
 DTYPES = ("float32", "float64")
 REMAT_LEVELS = ("period", "block", "learning", "acceleration")
@@ -220,24 +224,6 @@ class SimResult(NamedTuple):
     trace: Trace | None
 
 
-class _Carry(NamedTuple):
-    q: jnp.ndarray
-    qd: jnp.ndarray
-    e_prev: jnp.ndarray
-    xi: jnp.ndarray
-    u_prev: jnp.ndarray
-    S_acc: jnp.ndarray
-    w_hat: jnp.ndarray
-
-
-class _Acc(NamedTuple):
-    max_e: jnp.ndarray
-    sum_e2: jnp.ndarray
-    sum_s2: jnp.ndarray
-    max_u: jnp.ndarray
-    max_ee: jnp.ndarray
-
-
 def _reference_tables(exp: Experiment, dtype):
     ref = traj.reference(exp.path, exp.plant, exp.dt)
     fk = exp.plant.forward_kinematics
@@ -279,6 +265,7 @@ def simulate(
         raise ValueError("this disturbance draws noise: pass key=jax.random.key(seed)")
     if key is None:
         key = jax.random.key(0)
+    k0, k1 = key_words(key)
 
     ref, p_d = _reference_tables(exp, dtype)
     S, a, dt, P = exp.steps_per_period, exp.a, exp.dt, exp.periods
@@ -322,78 +309,56 @@ def simulate(
             ),
         )
 
-    def measure(q, noise):
-        qm = q
-        if dist.meas_noise_std is not None and noise is not None:
-            qm = qm + dist.meas_noise_std * noise
-        if dist.quantization is not None:
-            qm = jnp.round(qm / dist.quantization) * dist.quantization
-        return qm
+    lp = Loop(
+        plant=plant,
+        step_plant=step_plant,
+        gains=gains,
+        params=params,
+        nominal=nominal,
+        dist=dist,
+        dt=dt,
+        substeps=exp.substeps,
+        integrator=exp.integrator,
+        rolled=rolled,
+        controller=ctrl,
+        reaching=exp.reaching,
+        smc_scaling=exp.smc_scaling,
+        delay=exp.delay,
+        law=law,
+        lp_alpha=lp_alpha,
+        u_max=u_max,
+        has_fk=has_fk,
+    )
+
+    def learn_window(window, r):
+        """The learning instant on the window of the coefficients that block's step r touches."""
+
+        def learn(S_acc):
+            new = update_coefficients(
+                window, u_loc[r][:, None], S_acc[None, :], gains.K_L, law, decay
+            )
+            term = w_loc[r][:, None] * new
+            w_new = unrolled_sum(term) if B <= 64 else jnp.sum(term, axis=0)
+            return w_new, new
+
+        return learn
 
     def inner(c: _Carry, acc: _Acc, window, x, i, learn_now, r, t_off, noises):
-        q_d, qd_d, qdd_d, p_dk = x["q"][i], x["qd"][i], x["qdd"][i], x["p"][i]
-        qm = measure(c.q, noises[0][i] if noises[0] is not None else None)
-        e = qm - q_d
-        xi = c.xi + e * dt
-        s, e_dot = sliding_surface(e, c.e_prev, xi, gains.Lambda, gains.Gamma, dt)
-        s_learn = s
-        if law.dead_zone > 0:
-            s_learn = jnp.sign(s) * jnp.maximum(jnp.abs(s) - law.dead_zone, 0.0)
-        S_acc, w_hat = c.S_acc + s_learn * dt, c.w_hat
-        if learn_now:
-            if law.leakage > 0:
-                window = window * decay
-            window = window - gains.K_L * u_loc[r][:, None] * S_acc[None, :]
-            if law.projection > 0:
-                window = jnp.clip(window, -law.projection, law.projection)
-            w_new = (
-                unrolled_sum(w_loc[r][:, None] * window)
-                if B <= 64
-                else jnp.sum(w_loc[r][:, None] * window, axis=0)
-            )
-            w_hat = w_hat + lp_alpha * (w_new - w_hat) if law.lowpass_hz > 0 else w_new
-            S_acc = jnp.zeros_like(S_acc)
-        if ctrl == "pd":
-            u_cmd = feedback.pd(gains, e, e_dot)
-        elif ctrl == "smc":
-            qd_m = qd_d + e_dot
-            u_cmd = feedback.smc(
-                plant, nominal, gains, qm, qd_m, s, e, e_dot, qdd_d, exp.reaching, exp.smc_scaling
-            )
-        else:
-            u_cmd = feedback.smrlc(gains, s, w_hat, exp.reaching)
-        if u_max is not None:
-            u_cmd = jnp.clip(u_cmd, -u_max, u_max)
-        u = c.u_prev if exp.delay else u_cmd
-        d_ext = jnp.zeros_like(u)
-        if dist.periodic_cos is not None:
-            d_ext = d_ext + jnp.sum(
-                x["cos"][i][:, None] * dist.periodic_cos + x["sin"][i][:, None] * dist.periodic_sin,
-                axis=0,
-            )
-        if dist.torque_noise_std is not None:
-            d_ext = d_ext + dist.torque_noise_std * noises[1][i]
-        if dist.step_times is not None:
-            on = (t_off + x["t"][i]) >= dist.step_times  # (J,)
-            d_ext = d_ext + jnp.sum(on.astype(dtype)[:, None] * dist.step_torques, axis=0)
-        ee = (
-            jnp.linalg.norm(plant.forward_kinematics(qm) - p_dk) if has_fk else jnp.zeros((), dtype)
+        xk = Inputs(
+            q_d=x["q"][i],
+            qd_d=x["qd"][i],
+            qdd_d=x["qdd"][i],
+            p_d=x["p"][i],
+            t=t_off + x["t"][i],
+            cos=x["cos"][i] if "cos" in x else None,
+            sin=x["sin"][i] if "sin" in x else None,
+            meas_noise=noises[0][i] if noises[0] is not None else None,
+            torque_noise=noises[1][i] if noises[1] is not None else None,
         )
-        acc = _Acc(
-            max_e=jnp.maximum(acc.max_e, jnp.abs(e)),
-            sum_e2=acc.sum_e2 + e * e,
-            sum_s2=acc.sum_s2 + s * s,
-            max_u=jnp.maximum(acc.max_u, jnp.abs(u)),
-            max_ee=jnp.maximum(acc.max_ee, ee),
-        )
-        q_new, qd_new = plant_step(
-            step_plant, params, c.q, c.qd, u - d_ext, dt, exp.substeps, exp.integrator, rolled
-        )
-        c = _Carry(q_new, qd_new, e, xi, u_cmd, S_acc, w_hat)
-        rec = (qm, e, s, u, w_hat) if exp.trace else None
-        return c, acc, window, rec
+        c, acc, new, rec = step(lp, c, acc, xk, learn_window(window, r) if learn_now else None)
+        return c, acc, window if new is None else new, rec if exp.trace else None
 
-    def learning_step(state, xs_r, t_off, key_b):
+    def learning_step(state, xs_r, t_off):
         c, acc, window = state
         x, r, n_r = xs_r
         noises = (n_r[0], n_r[1])
@@ -427,15 +392,16 @@ def simulate(
     def block(state, xs_b):
         c, acc, C_rot, t_off, kp = state
         x_b, j = xs_b
-        kb = jax.random.fold_in(kp, j)
-        k1, k2 = jax.random.split(kb)
-        mn = jax.random.normal(k1, (R, a, n), dtype) if dist.meas_noise_std is not None else None
-        tn = jax.random.normal(k2, (R, a, n), dtype) if dist.torque_noise_std is not None else None
+        # In-loop noise: counter-based draws of (key, step, joint), as the fused kernel makes.
+        first = kp.astype(jnp.uint32) * np.uint32(S) + (j * (R * a)).astype(jnp.uint32)
+        draw = lambda stream: normal_block(k0, k1, first, (R, a, n), stream, n, dtype)
+        mn = draw(MEASUREMENT) if dist.meas_noise_std is not None else None
+        tn = draw(TORQUE) if dist.torque_noise_std is not None else None
         window = C_rot[:B]
 
         def body(st, xr):
             x_r, r, mn_r, tn_r = xr
-            return learning_step(st, (x_r, r, (mn_r, tn_r)), t_off, kb)
+            return learning_step(st, (x_r, r, (mn_r, tn_r)), t_off)
 
         (c, acc, window), out = jax.lax.scan(
             body, (c, acc, window), (x_b, jnp.arange(R), mn, tn), unroll=exp.unroll
@@ -454,7 +420,7 @@ def simulate(
         zeros = jnp.zeros((n,), dtype)
         acc = _Acc(zeros, zeros, zeros, zeros, jnp.zeros((), dtype))
         t_off = jnp.asarray(p * exp.T, dtype)
-        kp = jax.random.fold_in(key, p)
+        kp = p  # the period; the noise counters are steps of the run
         (c, acc, C_rot, _, _), out = jax.lax.scan(
             block_fn, (c, acc, C_rot, t_off, kp), (xs_ref, jnp.arange(nb))
         )
@@ -473,7 +439,7 @@ def simulate(
     if dist.q0_offset is not None:
         q0 = q0 + dist.q0_offset
     qd0 = jnp.asarray(ref.qd[0], dtype)
-    e0 = measure(q0, None) - jnp.asarray(ref.q[0], dtype)
+    e0 = measure(q0, dist, None) - jnp.asarray(ref.q[0], dtype)
     zeros = jnp.zeros((n,), dtype)
     c0 = _Carry(q=q0, qd=qd0, e_prev=e0, xi=zeros, u_prev=zeros, S_acc=zeros, w_hat=zeros)
     C0 = jnp.zeros((M, n), dtype) if init_coeffs is None else jnp.asarray(init_coeffs, dtype)

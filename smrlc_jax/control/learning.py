@@ -28,6 +28,7 @@ from typing import NamedTuple
 import numpy as np
 
 from smrlc_jax import basis
+from smrlc_jax import joints as J
 
 LAWS = ("nodal", "messner", "direct")
 SHAPES = ("hat", "fourier")
@@ -62,6 +63,36 @@ class LearningLaw:
     @property
     def kernel_span(self) -> float:
         return 2.0 / self.kernel_slope
+
+
+def learning_signal(s, law: LearningLaw):
+    """What the learning integrates: s, or sgn(s)·max(|s| − d, 0) with a dead zone d (any
+    per-joint form, ``smrlc_jax.joints``)."""
+    if law.dead_zone > 0:
+        return J.sign(s) * J.maximum(J.abs(s) - law.dead_zone, 0.0)
+    return s
+
+
+def update_coefficients(C, U, S, K_L, law: LearningLaw, decay: float):
+    """One learning instant on coefficients C (Eq. 45): Ĉ ← Ĉ − K_L ⊙ U · S, elementwise.
+
+    Broadcasting does the rest: C (B, n) with U (B, 1) and S (1, n) (the XLA window), or one
+    coefficient row per joint with U a scalar weight (the fused kernel). decay = exp(−σ aΔt)
+    applies the leakage first; the projection clips to [−c_max, c_max] after.
+    """
+    if law.leakage > 0:
+        C = C * decay
+    C = C - K_L * U * S
+    if law.projection > 0:
+        C = J.clip(C, -law.projection, law.projection)
+    return C
+
+
+def held_feedforward(w_hat, w_new, law: LearningLaw, alpha: float):
+    """ŵ_d held until the next learning instant: ŵ_new, or low-passed ŵ + α(ŵ_new − ŵ)."""
+    if law.lowpass_hz > 0:
+        return w_hat + alpha * (w_new - w_hat)
+    return w_new
 
 
 @functools.lru_cache(maxsize=32)

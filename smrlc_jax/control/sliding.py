@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import jax.numpy as jnp
+from smrlc_jax import joints as J
 
 REACHING = ("sign", "boundary")
 
@@ -17,9 +17,10 @@ def sliding_surface(e, e_prev, xi, Lambda, Gamma, dt):
 
 
 def reaching_law(s, Q, delta, mode: str):
-    """The switching term Q sgn(s) (Eq. 20) or Q s/(|s| + δ) with the boundary layer (Eq. 36); (n,)."""
+    """The switching term Q sgn(s) (Eq. 20) or Q s/(|s| + δ) with the boundary layer (Eq. 36); (n,)
+    or ``Joints`` (``smrlc_jax.joints``), as every function here."""
     if mode == "sign":
-        return Q * jnp.sign(s)
+        return Q * J.sign(s)
     if mode == "boundary":
-        return Q * s / (jnp.abs(s) + delta)
+        return Q * s / (J.abs(s) + delta)
     raise ValueError(f"unknown reaching law {mode!r}; allowed: {list(REACHING)}")

@@ -19,12 +19,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from smrlc_jax import joints as J
+
 Params = Any
 
 
 def viscous_coulomb(b, Fc, v_s, qd):
-    """Friction f(q̇) = b ⊙ q̇ + F_c ⊙ tanh(q̇ / v_s) (N·m or N); tanh smooths sgn at speed v_s."""
-    return b * qd + Fc * jnp.tanh(qd / v_s)
+    """Friction f(q̇) = b ⊙ q̇ + F_c ⊙ tanh(q̇ / v_s) (N·m or N); tanh smooths sgn at speed v_s.
+
+    Any per-joint form (``smrlc_jax.joints``): (n,) arrays or ``Joints``."""
+    return b * qd + Fc * J.tanh(qd / v_s)
 
 
 @dataclass(frozen=True)
@@ -36,6 +40,9 @@ class Plant:
     end-effector position in m (or None); inverse_kinematics(x) -> (n,) (or None).
     cpu_compiler_options: XLA options, as (name, value) pairs, for compiling this plant's
     programs on the CPU (``smrlc_jax.compile_options``; the MJX plants name some).
+    per_joint: the functions also take ``Joints`` (``smrlc_jax.joints``): q, q̇, u and the
+    per-joint parameters as tuples of per-joint arrays, M(q) as a tuple of rows. The fused
+    kernel needs it (closed-form plants written with ``joints.like`` / ``mat_like``).
     """
 
     name: str
@@ -52,6 +59,7 @@ class Plant:
     acceleration_fn: Callable | None = None
     mass_diagonal: Callable | None = None
     cpu_compiler_options: tuple[tuple[str, object], ...] = ()
+    per_joint: bool = False
 
     @property
     def n_dof(self) -> int:
@@ -151,12 +159,44 @@ def mat(rows):
     return jnp.moveaxis(vec([vec(r) for r in rows]), -1, -2)
 
 
+def mat_like(ref, rows):
+    """A matrix in the form of ``ref``: ``mat(rows)`` for an array, a tuple of ``Joints`` rows
+    (entries given as the Python number 0 kept as such, so products skip them) for ``Joints``."""
+    if J.is_joints(ref):
+        return tuple(J.Joints(r) for r in rows)
+    return mat(rows)
+
+
+def diag_like(ref, d):
+    """diag(d) in the form of ``ref`` (``jnp.diag`` for an array)."""
+    if J.is_joints(ref):
+        n = len(d)
+        return tuple(J.Joints(d[i] if i == j else 0 for j in range(n)) for i in range(n))
+    return jnp.diag(d)
+
+
+def entry(A, i, j):
+    """A_ij of a matrix in either form."""
+    return A[i][j] if isinstance(A, tuple) else A[..., i, j]
+
+
 def matvec(A, x):
     """A x for a small (n, n) A as an unrolled sum of columns.
 
     Elementwise only: a dot call costs more than the product at n ≤ 8, and a reduction ends an
-    XLA fusion (on a GPU each ended fusion is another kernel launch per step).
+    XLA fusion (on a GPU each ended fusion is another kernel launch per step). A tuple of
+    ``Joints`` rows (``mat_like``) with a ``Joints`` x gives a ``Joints``, skipping zero entries.
     """
+    if isinstance(A, tuple):
+        out = []
+        for row in A:
+            acc = None
+            for a, xj in zip(row, x, strict=True):
+                if isinstance(a, int | float) and a == 0:
+                    continue
+                acc = a * xj if acc is None else acc + a * xj
+            out.append(0.0 * x[0] if acc is None else acc)
+        return J.Joints(out)
     out = A[..., :, 0] * x[..., 0]
     for j in range(1, A.shape[-1]):
         out = out + A[..., :, j] * x[..., j]
@@ -196,20 +236,20 @@ def solve_spd(A, b):
     again, whose reverse mode is cheaper than that of the factorisation's unrolled entries
     (planar2 tuning-loss gradient, batch 64: 0.72 s against 0.90 s; benchmarks/RESULTS.md).
     """
-    n = A.shape[-1]
+    n = len(A) if isinstance(A, tuple) else A.shape[-1]
     L = [[None] * n for _ in range(n)]
     for j in range(n):
-        d = A[j, j] - sum(L[j][k] * L[j][k] for k in range(j))
+        d = entry(A, j, j) - sum(L[j][k] * L[j][k] for k in range(j))
         L[j][j] = jnp.sqrt(d)
         for i in range(j + 1, n):
-            L[i][j] = (A[i, j] - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
+            L[i][j] = (entry(A, i, j) - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
     y = [None] * n
     for i in range(n):
         y[i] = (b[i] - sum(L[i][k] * y[k] for k in range(i))) / L[i][i]
     x = [None] * n
     for i in reversed(range(n)):
         x[i] = (y[i] - sum(L[k][i] * x[k] for k in range(i + 1, n))) / L[i][i]
-    return vec(x)
+    return J.like(b, x)
 
 
 @solve_spd.defjvp

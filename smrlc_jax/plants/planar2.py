@@ -12,12 +12,12 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
+from smrlc_jax.joints import like
 from smrlc_jax.plants.base import (
     Plant,
     lagrangian_plant,
-    mat,
+    mat_like,
     matrix_bias,
-    vec,
     viscous_coulomb,
     with_derivatives_of,
 )
@@ -59,14 +59,14 @@ def mass_matrix(p: Planar2Params, q):
     m11 = p.m1 * lc1**2 + I1 + p.m2 * (p.l1**2 + lc2**2 + 2 * p.l1 * lc2 * c2) + I2
     m12 = p.m2 * (lc2**2 + p.l1 * lc2 * c2) + I2
     m22 = p.m2 * lc2**2 + I2 + 0.0 * c2
-    return mat([[m11, m12], [m12, m22]])
+    return mat_like(q, [[m11, m12], [m12, m22]])
 
 
 def coriolis(p: Planar2Params, q, qd):
     """Christoffel C(q, q̇): h = −m2 l1 lc2 sin q2; C = [[h q̇2, h(q̇1+q̇2)], [−h q̇1, 0]]."""
     _, lc2, _, _ = _inertias(p)
     h = -p.m2 * p.l1 * lc2 * jnp.sin(q[1])
-    return mat([[h * qd[1], h * (qd[0] + qd[1])], [-h * qd[0], 0]])
+    return mat_like(q, [[h * qd[1], h * (qd[0] + qd[1])], [-h * qd[0], 0]])
 
 
 def bias_closed_form(p: Planar2Params, q, qd):
@@ -74,7 +74,7 @@ def bias_closed_form(p: Planar2Params, q, qd):
     ``coriolis`` times q̇ plus ``gravity`` in exact arithmetic, without the 2 × 2 matrix."""
     _, lc2, _, _ = _inertias(p)
     h = -p.m2 * p.l1 * lc2 * jnp.sin(q[1])
-    return vec([h * qd[1] * (2 * qd[0] + qd[1]), -h * qd[0] ** 2]) + gravity(p, q)
+    return like(q, [h * qd[1] * (2 * qd[0] + qd[1]), -h * qd[0] ** 2]) + gravity(p, q)
 
 
 def potential(p: Planar2Params, q):
@@ -89,7 +89,7 @@ def gravity(p: Planar2Params, q):
     """G = ∇U (N·m), shape (2,)."""
     lc1, lc2, _, _ = _inertias(p)
     c1, c12 = jnp.cos(q[0]), jnp.cos(q[0] + q[1])
-    return p.g * vec([(p.m1 * lc1 + p.m2 * p.l1) * c1 + p.m2 * lc2 * c12, p.m2 * lc2 * c12])
+    return p.g * like(q, [(p.m1 * lc1 + p.m2 * p.l1) * c1 + p.m2 * lc2 * c12, p.m2 * lc2 * c12])
 
 
 def friction(p: Planar2Params, qd):
@@ -101,11 +101,12 @@ _L1 = _L2 = 0.4  # kinematics use the nominal link lengths (geometry is known ex
 
 def forward_kinematics(q):
     """End-effector (x, y) in m."""
-    return vec(
+    return like(
+        q,
         [
             _L1 * jnp.cos(q[0]) + _L2 * jnp.cos(q[0] + q[1]),
             _L1 * jnp.sin(q[0]) + _L2 * jnp.sin(q[0] + q[1]),
-        ]
+        ],
     )
 
 
@@ -131,5 +132,7 @@ _COMMON = dict(
 bias = with_derivatives_of(matrix_bias(coriolis, gravity), bias_closed_form)
 """C(q, q̇) q̇ + G(q) (N·m): values of the matrix form, derivatives of the closed form."""
 
-PLANAR2 = Plant(name="planar2", coriolis=coriolis, gravity=gravity, bias_fn=bias, **_COMMON)
+PLANAR2 = Plant(
+    name="planar2", coriolis=coriolis, gravity=gravity, bias_fn=bias, per_joint=True, **_COMMON
+)
 PLANAR2_LAGRANGIAN = lagrangian_plant(name="planar2_lagrangian", potential=potential, **_COMMON)

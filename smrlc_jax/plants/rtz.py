@@ -14,12 +14,13 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
+from smrlc_jax.joints import like
 from smrlc_jax.plants.base import (
     Plant,
+    diag_like,
     lagrangian_plant,
-    mat,
+    mat_like,
     matrix_bias,
-    vec,
     viscous_coulomb,
     with_derivatives_of,
 )
@@ -58,12 +59,12 @@ def mass_diagonal(p: RTZParams, q):
     """diag M(q) = (I1 + I2 + (M3+M4)R², M3+M4, M4 + m_z) (kg m², kg, kg); shape (3,)."""
     m34 = p.M3 + p.M4
     R = q[1]
-    return vec([p.I1 + p.I2 + m34 * R**2, m34 + 0.0 * R, p.M4 + p.m_z_extra + 0.0 * R])
+    return like(q, [p.I1 + p.I2 + m34 * R**2, m34 + 0.0 * R, p.M4 + p.m_z_extra + 0.0 * R])
 
 
 def mass_matrix(p: RTZParams, q):
     """M(q) = diag(mass_diagonal(p, q)); shape (3, 3)."""
-    return jnp.diag(mass_diagonal(p, q))
+    return diag_like(q, mass_diagonal(p, q))
 
 
 def coriolis(p: RTZParams, q, qd):
@@ -72,12 +73,12 @@ def coriolis(p: RTZParams, q, qd):
     R = q[1]
     th_d, R_d = qd[0], qd[1]
     z = 0.0 * R
-    return mat([[m34 * R * R_d, m34 * R * th_d, 0], [-m34 * R * th_d, 0, 0], [z, 0, 0]])
+    return mat_like(q, [[m34 * R * R_d, m34 * R * th_d, 0], [-m34 * R * th_d, 0, 0], [z, 0, 0]])
 
 
 def gravity(p: RTZParams, q):
     """G = [0, 0, M4 g] (N·m, N, N)."""
-    return vec([0, 0, p.M4 * p.g + 0.0 * q[0]])
+    return like(q, [0, 0, p.M4 * p.g + 0.0 * q[0]])
 
 
 def bias_closed_form(p: RTZParams, q, qd):
@@ -85,7 +86,7 @@ def bias_closed_form(p: RTZParams, q, qd):
     ``coriolis`` times q̇ plus ``gravity`` in exact arithmetic, without the 3 × 3 matrix."""
     m34R = (p.M3 + p.M4) * q[1]
     th_d, R_d = qd[0], qd[1]
-    return vec([2.0 * (m34R * R_d) * th_d, -((m34R * th_d) * th_d), p.M4 * p.g + 0.0 * m34R])
+    return like(q, [2.0 * (m34R * R_d) * th_d, -((m34R * th_d) * th_d), p.M4 * p.g + 0.0 * m34R])
 
 
 bias = with_derivatives_of(matrix_bias(coriolis, gravity), bias_closed_form)
@@ -103,7 +104,7 @@ def friction(p: RTZParams, qd):
 
 def forward_kinematics(q):
     """End-effector position (x, y, z) = (R cos θ, R sin θ, Z) in m."""
-    return vec([q[1] * jnp.cos(q[0]), q[1] * jnp.sin(q[0]), q[2]])
+    return like(q, [q[1] * jnp.cos(q[0]), q[1] * jnp.sin(q[0]), q[2]])
 
 
 def inverse_kinematics(x):
@@ -127,6 +128,7 @@ RTZ = Plant(
     gravity=gravity,
     bias_fn=bias,
     mass_diagonal=mass_diagonal,
+    per_joint=True,
     **_COMMON,
 )
 """The R-θ-Z robot in closed form."""
