@@ -38,6 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from smrlc_jax import joints as J
 from smrlc_jax.validate import numeric_array
 
 
@@ -288,8 +289,8 @@ def with_stribeck(plant):
     """
 
     def stribeck(p, qd):
-        peak = p.ratio * p.base.Fc * jnp.exp(-((qd / p.speed) ** 2))
-        return peak * jnp.tanh(qd / p.base.v_s)
+        peak = p.ratio * p.base.Fc * J.exp(-((qd / p.speed) ** 2))  # either per-joint form
+        return peak * J.tanh(qd / p.base.v_s)
 
     def lift(f):
         return lambda p, *args: f(p.base, *args)
@@ -522,7 +523,7 @@ def spec_from_dict(table: dict, *, plant, horizon: float) -> MonteCarloSpec:
         _known(sub, {"std", "hold"}, at)
         if "std" not in sub:
             raise ValueError(f"{at}: give std (N·m or N per joint)")
-        kw["torque_noise_std"] = _dist(sub["std"], f"{at}.std", shape=(n,))
+        kw["torque_noise_std"] = _dist(sub["std"], f"{at}.std", shape=(n,), nonneg=True)
         hold = sub.get("hold", 0.0)
         if (
             isinstance(hold, bool)
@@ -544,7 +545,9 @@ def spec_from_dict(table: dict, *, plant, horizon: float) -> MonteCarloSpec:
         time = sub.get("time", {"dist": "uniform", "low": 0.0, "high": float(horizon)})
         kw["step_time"] = _dist(time, f"{at}.time", shape=(J,))
     if "meas_noise" in table:
-        kw["meas_noise_std"] = _dist(table["meas_noise"], "[montecarlo].meas_noise", shape=(n,))
+        kw["meas_noise_std"] = _dist(
+            table["meas_noise"], "[montecarlo].meas_noise", shape=(n,), nonneg=True
+        )
     if "quantization" in table:
         kw["quantization"] = _dist(
             table["quantization"], "[montecarlo].quantization", shape=(n,), positive=True
@@ -578,8 +581,16 @@ def _count(v, where: str) -> int:
     return v
 
 
-def _dist(raw, where: str, *, shape: tuple[int, ...] | None = None, positive: bool = False) -> Dist:
-    """A number or list (constant) or a ``{dist = ..., ...}`` table, validated at ``where``."""
+def _dist(
+    raw,
+    where: str,
+    *,
+    shape: tuple[int, ...] | None = None,
+    positive: bool = False,
+    nonneg: bool = False,
+) -> Dist:
+    """A number or list (constant) or a ``{dist = ..., ...}`` table, validated at ``where``;
+    ``positive``: every draw > 0; ``nonneg``: every draw ≥ 0 (a standard deviation)."""
     try:
         if isinstance(raw, dict):
             raw = dict(raw)
@@ -597,4 +608,14 @@ def _dist(raw, where: str, *, shape: tuple[int, ...] | None = None, positive: bo
         raise ValueError(f"{where}: every value must be > 0")
     if positive and d.kind == "normal":
         raise ValueError(f"{where}: must stay > 0; use lognormal, uniform or constant")
+    if nonneg and d.kind in ("constant", "uniform") and np.any(np.asarray(d.params[0]) < 0):
+        what = "every value" if d.kind == "constant" else "uniform.low"
+        raise ValueError(
+            f"{where}: {what} must be ≥ 0 (a standard deviation), got {np.asarray(d.params[0]).tolist()}"
+        )
+    if nonneg and d.kind == "normal":
+        raise ValueError(
+            f"{where}: a standard deviation must stay ≥ 0 and a normal draw can be negative; "
+            "use lognormal, uniform or constant"
+        )
     return d
