@@ -569,7 +569,7 @@ class BoundLoss:
     """The theorem's ultimate bound, convention ``sound`` (docs/theory.md §5), divided by ``unit``.
 
     L0, L1, L2: Condition 3 (‖d‖ ≤ L0 + L1‖ė‖ + L2‖e‖); lambda_max_M: λ_max(M) over the path.
-    Defaults are THEORY §5's example values (L0 = 2, L1 = L2 = 0.1, λ_max(M) = 5), not a fit to
+    Defaults are docs/theory.md §5's example values (L0 = 2, L1 = L2 = 0.1, λ_max(M) = 5), not a fit to
     the plant. sigma_s: fix σ_S (None: optimised on the theorem's grid). Where no (c, σ_S) of
     the grid makes R_S positive definite the loss is ``infeasible_value`` +
     ``infeasible_slope``·max(0, −margin) (``feasibility_margin``, in 1/s): finite, and growing

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-THEORY = ROOT / "docs" / "theory.md"
+PAGE = ROOT / "docs" / "theory.md"
 SUFFIXES = (".py", ".md", ".toml", ".ipynb", ".xml")
 
 _NUM = r"\d+(?:\.\d+)*"
@@ -78,7 +78,7 @@ def problems(
             path, _, anchor = target.partition("#")
             if path.startswith(("http:", "https:")):
                 continue
-            if (base / path).resolve() != THEORY.resolve():
+            if (base / path).resolve() != PAGE.resolve():
                 found.append(f"{where}: link {target!r} does not lead to docs/theory.md")
             elif anchor and anchor not in page_anchors:
                 found.append(f"{where}: link {target!r}: no heading of docs/theory.md has it")
@@ -113,7 +113,7 @@ def _tracked_files() -> list[Path]:
 
 @pytest.fixture(scope="module")
 def page():
-    text = THEORY.read_text(encoding="utf-8")
+    text = PAGE.read_text(encoding="utf-8")
     return headings(text), anchors(text)
 
 
