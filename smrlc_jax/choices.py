@@ -25,11 +25,11 @@ model; only the SMC has a model to scale by)."""
 
 
 def inapplicable(controller: str, given: dict[str, object]) -> list[str]:
-    """The flags of ``given`` (flag -> value, None when not given) that ``controller`` ignores,
-    as readable phrases; empty when all apply."""
+    """The options of ``given`` (flag -> value, None when not given) that ``controller`` does not
+    use, as phrases such as "--learning messner (smrlc only)"; empty when all apply."""
     out = []
     for flag, value in given.items():
         users = APPLIES_TO[flag]
         if value is not None and controller not in users:
-            out.append(f"{flag} {value} applies only to --controller {' or '.join(users)}")
+            out.append(f"{flag} {value} ({' and '.join(users)} only)")
     return out

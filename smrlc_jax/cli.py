@@ -162,9 +162,11 @@ def check_applicable(args, controller: str) -> None:
     }
     wrong = choices.inapplicable(controller, given)
     if wrong:
+        source = "--controller" if getattr(args, "controller", None) else "the config's controller"
+        verb, pronoun = ("does", "it") if len(wrong) == 1 else ("do", "them")
         raise UsageError(
-            f"the controller is {controller}, which does not use: {'; '.join(wrong)}. "
-            "Drop these options or choose another --controller"
+            f"{' and '.join(wrong)} {verb} not apply to {source} {controller}: "
+            f"drop {pronoun} or choose another --controller"
         )
 
 

@@ -183,12 +183,12 @@ def default_out(labels: list[str]) -> Path:
 def run(args) -> int:
     from smrlc_jax.results import check_writable
 
+    if args.out and Path(args.out).suffix.lower() != ".png":
+        raise _error(f"--out {args.out!r}: the figure is a PNG; give a name ending in .png")
     runs = load_runs(args.files)
     out = None
     if not args.no_figure:
         out = Path(args.out) if args.out else default_out(list(runs))
-        if out.suffix.lower() != ".png":
-            raise _error(f"--out {str(out)!r}: the figure is a PNG; give a name ending in .png")
         check_writable(out, force=args.force)
     print(tables(runs))
     if out is not None:
