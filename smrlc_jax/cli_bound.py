@@ -5,17 +5,23 @@
                 [--json]
 
 Gains are comma-separated diagonals (one value per joint, or one value for all joints) that
-override the config's. L0, L1, L2 and λ_max(M) that are not given are fitted from the config's
-true plant, trajectory and disturbance model (``smrlc_jax.condition3``: the definition of d, the
-box of states and what the fit does and does not cover are in its docstring); any that are given
-are held while the others are fitted. The boundary-layer offset Σ q_i δ_i enters when the
+override the config's. L0, L1, L2 and λ_max(M) come from the options ("given"), else from the
+config's ``[bound]`` table with the source recorded there (``tuned.toml`` from ``smrlc tune``
+has one: the constants and sources its bound used, so that this command gives tune's number;
+``--refit`` ignores the table), else they are fitted from the config's true plant, trajectory
+and disturbance model (``smrlc_jax.condition3``: the definition of d, the box of states and
+what the fit does and does not cover are in its docstring); any that are known are held while
+the others are fitted. The number comes from ``bound_inputs.evaluate``, which ``smrlc tune``
+and ``smrlc sweep`` use too. The boundary-layer offset Σ q_i δ_i enters when the
 config's reaching law is "boundary". σ_S (and c for ``sound``) are optimised unless given.
 
 Output: a human summary, or with ``--json`` one object with the keys of
 ``theorem.bound_report`` (convention, valid, R, R_positive_definite, sigma_d, sigma_tau,
 sigma_beta, gamma, epsilon, ultimate_bound, sigma_s, note; c and rho for ``sound``) and
-``inputs`` (every number used, each with its ``source``: "given", "config", "fitted" or
-"optimised"), ``fitted`` (names of the fitted inputs), ``fit`` (how they were fitted, or null),
+``inputs`` (every number used, each with its ``source``: for L0, L1, L2 and λ_max(M) "given",
+"illustrative" or "fitted" with their ``unit`` and a ``detail``; for gains "given" or "config";
+σ_S and c "optimised" unless given), ``unit`` (of the ultimate bound), ``fitted`` (names of
+the inputs fitted by this run), ``fit`` (how they were fitted, or null),
 ``box_check``, ``slow_pole`` and ``config``. When R is not positive definite, gamma is 0 and
 ultimate_bound is null. Bad input (negative or zero gains, negative L, a wrong number of
 entries) exits with status 2 and a message naming the option.
@@ -58,15 +64,21 @@ def add_arguments(p) -> None:
             f"--{name}",
             dest=name,
             metavar="X",
-            help=f"Condition-3 constant {name} ≥ 0 (default: fitted)",
+            help=f"Condition-3 constant {name} ≥ 0 (default: the config's [bound], else fitted)",
         )
     p.add_argument(
         "--lambda-max-M",
         dest="lambda_max_M",
         metavar="X",
-        help="λ_max(M) > 0 over the trajectory (default: fitted)",
+        help="λ_max(M) > 0 over the trajectory (default: the config's [bound], else fitted)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument(
+        "--refit",
+        action="store_true",
+        help="fit L0, L1, L2 and λ_max(M) even where the config's [bound] table gives them "
+        "(options still win)",
+    )
     g = p.add_argument_group("Condition-3 fit (used only for inputs that are not given)")
     g.add_argument(
         "--box-e",
@@ -167,6 +179,7 @@ def compute(args) -> dict:
     """Everything ``run`` prints, as a JSON-able dict (see the module docstring)."""
     import jax
 
+    from smrlc_jax import bound_inputs as bi
     from smrlc_jax import condition3 as c3
     from smrlc_jax import config, theorem
     from smrlc_jax import trajectory as traj
@@ -194,6 +207,18 @@ def compute(args) -> dict:
     sigma_s = None
     if getattr(args, "sigma_s", None) is not None:
         sigma_s = _positive(args.sigma_s, "--sigma-s")
+    # options first, then the config's [bound] table (smrlc tune writes one), then the fit
+    consts = {k: bi.Constant(v, "given", "option") for k, v in given.items()}
+    if lam_given is not None:
+        consts["lambda_max_M"] = bi.Constant(lam_given, "given", "option")
+    table = {} if getattr(args, "refit", False) else cfg.resolved.get("bound", {})
+    for k, c in bi.from_table(table, f"{cfg.name} [bound]").items():
+        consts.setdefault(k, c)
+    sigma_from_table = sigma_s is None and "sigma_s" in table
+    if sigma_from_table:
+        sigma_s = table["sigma_s"]
+    given = {k: consts[k].value for k in ("L0", "L1", "L2") if k in consts}
+    lam_given = consts["lambda_max_M"].value if "lambda_max_M" in consts else None
     for flag, v in (("--times", args.times), ("--samples", args.samples)):
         if v < 1:
             raise ConfigError(f"{flag} = {v} must be ≥ 1")
@@ -241,47 +266,33 @@ def compute(args) -> dict:
             fixed=given if len(given) < 3 else None,
         )
         lam_fit, lam_over = fit.lambda_max_M, fit.lambda_over
-    L = {k: given[k] if k in given else getattr(fit, k) for k in ("L0", "L1", "L2")}
-    lam = lam_given if lam_given is not None else lam_fit
-    offset = c3.layer_offset(gains, exp.reaching)
-    inputs = theorem.BoundInputs(
-        L0=L["L0"],
-        L1=L["L1"],
-        L2=L["L2"],
-        lambda_max_M=lam,
+    for k in ("L0", "L1", "L2"):
+        if k not in consts:
+            consts[k] = bi.Constant(getattr(fit, k), "fitted", "Condition-3 fit on the box")
+    if "lambda_max_M" not in consts:
+        consts["lambda_max_M"] = bi.Constant(lam_fit, "fitted", f"over the {lam_over}")
+    report = bi.evaluate(
+        gains,
+        consts,
+        reaching=exp.reaching,
+        joint_units=plant.joint_units,
+        convention=args.convention,
+        objective=args.objective,
         sigma_s=sigma_s,
-        layer_offset=offset,
     )
     with jax.enable_x64(True):
         g64 = type(gains)(*(np.asarray(x, np.float64) for x in gains))
-        result = theorem.bound(g64, inputs, args.convention, objective=args.objective)
-        report = theorem.bound_report(result)
         pole = np.asarray(theorem.slow_sliding_pole(g64), np.float64)
-        R_eigs = np.linalg.eigvalsh(np.asarray(result.R, np.float64))
-    if not (report["R_positive_definite"] and report["valid"]):
-        for k in ("sigma_d", "sigma_tau", "sigma_beta", "gamma"):
-            report[k] = 0.0
-        report["ultimate_bound"] = None
-        report["valid"] = False
+    R_eigs = np.linalg.eigvalsh(np.asarray(report["R"], np.float64))
 
-    src = lambda k, given_: "given" if given_ else "fitted"
     # with no valid point on the grid, the "optimiser" is only the grid's first point
     opt = "optimised" if report["valid"] else "not optimised: no value gives a bound"
+    sigma_src = "config [bound]" if sigma_from_table else "given"
     report["inputs"] = {
-        **{k: {"value": L[k], "source": src(k, k in given)} for k in ("L0", "L1", "L2")},
-        "lambda_max_M": {
-            "value": lam,
-            "source": src("lambda_max_M", lam_given is not None),
-            **({"over": lam_over} if lam_given is None else {}),
-        },
+        **report["inputs"],
         "sigma_s": {
             "value": report["sigma_s"],
-            "source": "given" if sigma_s is not None else opt,
-        },
-        "layer_offset": {
-            "value": offset,
-            "source": f"config: reaching = {exp.reaching!r}"
-            + (" (Σ q_i δ_i)" if exp.reaching == "boundary" else " (exact sgn, 0)"),
+            "source": sigma_src if sigma_s is not None else opt,
         },
         **{
             name: {"value": np.asarray(getattr(gains, name), np.float64).tolist(), "source": s}
@@ -295,9 +306,9 @@ def compute(args) -> dict:
         }
     if args.convention == "sound":
         report["inputs"]["c"] = {"value": report["c"], "source": opt}
-    report["fitted"] = [k for k in ("L0", "L1", "L2") if k not in given] + (
-        ["lambda_max_M"] if lam_given is None else []
-    )
+    report["fitted"] = [
+        k for k in bi.CONSTANTS if k not in given and (k != "lambda_max_M" or lam_given is None)
+    ]
     report["fit"] = fit.as_dict() if fit is not None else None
     report["R_eigenvalues"] = R_eigs.tolist()
     report["objective"] = args.objective
@@ -334,6 +345,8 @@ def _fmt(x, digits=4) -> str:
 
 
 def format_human(rep: dict) -> str:
+    from smrlc_jax import bound_inputs
+
     cf = rep["config"]
     inp = rep["inputs"]
     lines = [
@@ -345,15 +358,7 @@ def format_human(rep: dict) -> str:
             for k in ("Lambda", "Gamma", "K", "Q")
         ),
     ]
-    lam = inp["lambda_max_M"]
-    lam_src = lam["source"] + (f" over the {lam['over']}" if "over" in lam else "")
-    lines.append(
-        "inputs: "
-        + "  ".join(
-            f"{k} = {_fmt(inp[k]['value'])} ({inp[k]['source']})" for k in ("L0", "L1", "L2")
-        )
-        + f"  λ_max(M) = {_fmt(lam['value'])} ({lam_src})"
-    )
+    lines.append("inputs: " + bound_inputs.describe_inputs(rep))
     lines.append(
         f"        σ_S = {_fmt(inp['sigma_s']['value'])} ({inp['sigma_s']['source']})"
         + (f"  c = {_fmt(inp['c']['value'])} ({inp['c']['source']})" if "c" in inp else "")
@@ -391,9 +396,7 @@ def format_human(rep: dict) -> str:
                 "L0 ≤ λ_min(Q), except for 'paper'), whatever σ_S and c)"
             )
     else:
-        units = set(cf["joint_units"])
-        unit = units.pop() if len(units) == 1 else "joint units (rad and m mixed)"
-        lines.append(f"ultimate bound: limsup ‖e‖ ≤ {_fmt(rep['ultimate_bound'])} {unit}")
+        lines.append(f"ultimate bound: limsup ‖e‖ ≤ {bound_inputs.format_bound(rep)}")
         bc = rep["box_check"]
         if bc is not None and not bc["bound_inside_box"]:
             lines.append(

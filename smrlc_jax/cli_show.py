@@ -175,13 +175,15 @@ def show_tune(summary: dict) -> str:
             f"  {tag:>13}: last-period RMS error per joint (mrad | mm, batch mean) [{text}], "
             f"diverged {ev['diverged']}/{ev['samples']}"
         )
-    u = lambda b: "none" if not b or b.get("ultimate_bound") is None else (
-        f"{1e3 * b['ultimate_bound']:.4g} mm"
-    )  # fmt: skip
+    from smrlc_jax import bound_inputs
+
+    after = summary.get("bound_after")
     lines.append(
-        f"bound (sound): before {u(summary.get('bound_before'))}, "
-        f"after {u(summary.get('bound_after'))}"
+        f"bound (sound): before {bound_inputs.format_bound(summary.get('bound_before'))}, "
+        f"after {bound_inputs.format_bound(after)}"
     )
+    if after and "inputs" in after:
+        lines.append(f"  from {bound_inputs.describe_inputs(after)}")
     lines.append(_provenance_line(summary.get("provenance")))
     return "\n".join(lines)
 

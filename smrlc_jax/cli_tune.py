@@ -110,6 +110,7 @@ class Setup:
     loss: object  # tune.Loss
     bound_source: str
     bound_fit: dict | None
+    bound_constants: dict  # name -> bound_inputs.Constant: value, source, detail
     surrogate: object  # tune.Surrogate
     optimizer: object  # tune.OptimizerSpec
     steps: int
@@ -265,8 +266,19 @@ def setup_from_dict(raw: dict, *, base_dir, name: str, steps=None, path=None) ->
         from smrlc_jax import condition3
 
         fitted = condition3.fit_config(cfg).as_dict()
-    defaults = tune.BoundLoss()
-    pick = lambda k: fitted[k] if fitted else _opt(b, k, "tune.bound", getattr(defaults, k))
+    from smrlc_jax import bound_inputs
+
+    constants = {}  # what the bound reports say about each constant (bound_inputs.Constant)
+    for k, default in bound_inputs.ILLUSTRATIVE.items():
+        if fitted:
+            constants[k] = bound_inputs.Constant(fitted[k], "fitted", "at the initial gains")
+        elif k in b:
+            constants[k] = bound_inputs.Constant(
+                _opt(b, k, "tune.bound", default), "given", "[tune.bound]"
+            )
+        else:
+            constants[k] = bound_inputs.Constant(default, "illustrative", "[tune.bound] gives none")
+    pick = lambda k: constants[k].value
     bound = tune.BoundLoss(
         L0=pick("L0"),
         L1=pick("L1"),
@@ -382,6 +394,7 @@ def setup_from_dict(raw: dict, *, base_dir, name: str, steps=None, path=None) ->
         loss=loss,
         bound_source=source,
         bound_fit=fitted,
+        bound_constants=constants,
         surrogate=sur,
         optimizer=opt,
         steps=n_steps,
@@ -460,31 +473,38 @@ def tuned_config(cfg, gains, name: str | None = None) -> dict:
 def _tuned_toml(setup: Setup, gains) -> str:
     import tomli_w
 
+    from smrlc_jax import bound_inputs
+
     head = (
         f"# Tuned by `smrlc tune --config {setup.path}` from {setup.experiment_path.name}:\n"
         "# the complete experiment config with the tuned [gains] (and [experiment].name\n"
         "# <tuning name>_tuned); `smrlc simulate --config` and `smrlc bound --config` read it as\n"
-        "# it is.\n"
+        "# it is. [bound] holds the Condition-3 constants and λ_max(M) that tune's bound used,\n"
+        "# with their sources (given, illustrative or fitted), so that `smrlc bound --config`\n"
+        "# prints tune's number; `smrlc bound --refit` fits them instead.\n"
     )
-    return head + tomli_w.dumps(tuned_config(setup.cfg, gains, f"{setup.name}_tuned"))
+    raw = tuned_config(setup.cfg, gains, f"{setup.name}_tuned")
+    raw["bound"] = bound_inputs.as_table(setup.bound_constants, setup.loss.bound.sigma_s)
+    return head + tomli_w.dumps(raw)
 
 
 # --- reporting -------------------------------------------------------------------------------
 
 
 def _bound_report(setup: Setup, gains) -> dict:
-    from smrlc_jax import theorem
+    """The sound bound for ``gains`` with the constants of the loss, by the function that
+    ``smrlc bound`` uses (``bound_inputs.evaluate``, float64): ``smrlc bound --config tuned.toml``
+    reads the same constants from tuned.toml's [bound] table and prints the same number."""
+    from smrlc_jax import bound_inputs
 
-    inputs = setup.loss.bound.inputs(gains, setup.cfg.experiment.reaching)
-    rep = theorem.bound_report(theorem.bound(gains, inputs, "sound"))
-    rep["inputs"] = {
-        "L0": setup.loss.bound.L0,
-        "L1": setup.loss.bound.L1,
-        "L2": setup.loss.bound.L2,
-        "lambda_max_M": setup.loss.bound.lambda_max_M,
-        "source": setup.bound_source,
-    }
-    return rep
+    exp = setup.cfg.experiment
+    return bound_inputs.evaluate(
+        gains,
+        setup.bound_constants,
+        reaching=exp.reaching,
+        joint_units=exp.plant.joint_units,
+        sigma_s=setup.loss.bound.sigma_s,
+    )
 
 
 def _per_period(ev) -> dict:
@@ -769,7 +789,8 @@ def run(args) -> int:
     summary["files"] = sorted(p.name for p in files) + ["summary.json"]
     write_json(out / "summary.json", summary)
 
-    u = lambda v: "none" if v is None else f"{1e3 * v:.4g} mm"
+    from smrlc_jax import bound_inputs
+
     print(
         f"status {res.status} after {res.steps} steps ({t_tune:.1f} s; "
         f"{problem.gradient_mode}-mode gradient ≈ {multiple:.1f}× a forward pass)"
@@ -794,8 +815,13 @@ def run(args) -> int:
             f"{key} loss {evs[key]['random_search']['loss']:.4g}"
         )
     print(
-        f"bound (sound): before {u(summary['bound_before']['ultimate_bound'])}, "
-        f"after {u(summary['bound_after']['ultimate_bound'])}"
+        f"bound (sound, docs/theory.md §5): before "
+        f"{bound_inputs.format_bound(summary['bound_before'])}, after "
+        f"{bound_inputs.format_bound(summary['bound_after'])}"
     )
+    print(f"  from {bound_inputs.describe_inputs(summary['bound_after'])}")
+    print(f"  `smrlc bound --config {out / 'tuned.toml'}` repeats it (its [bound] table)")
+    if "bound_note" in summary:
+        print(f"  note: {summary['bound_note']}")
     print(f"wrote {out}/: {', '.join(summary['files'])} in {summary['wall_s']['total']:.0f} s")
     return 0

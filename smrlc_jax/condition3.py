@@ -386,10 +386,11 @@ def workspace_points(lo, hi, *, n_random: int = 4096, seed: int = 0) -> np.ndarr
 
 
 def layer_offset(gains: Gains, reaching: str) -> float:
-    """Σ_i q_i δ_i for the boundary layer (``reaching = "boundary"``, Eq. 36), else 0."""
-    if reaching == "boundary":
-        return float(np.sum(np.asarray(gains.Q, np.float64) * np.asarray(gains.delta, np.float64)))
-    return 0.0
+    """Σ_i q_i δ_i for the boundary layer (``reaching = "boundary"``, Eq. 36), else 0 (float64;
+    ``theorem.layer_offset`` on the gains)."""
+    with jax.enable_x64(True):
+        g64 = Gains(*(np.asarray(x, np.float64) for x in gains))
+        return float(theorem.layer_offset(g64, reaching))
 
 
 # --- the fit ----------------------------------------------------------------------------------

@@ -12,6 +12,8 @@ One vocabulary across TOML, CLI and Python, from the paper. Sections and keys:
 [plant]       the true plant's parameters (keys of the plant's parameter tuple)
 [nominal]     the SMC's model parameters (same keys; missing keys copy [plant])
 [disturbance] keys of ``smrlc_jax.disturbance.Disturbance``
+[bound]       L0, L1, L2, lambda_max_M, sigma_s, source: the theorem's constants for
+              ``smrlc bound`` (``smrlc_jax.bound_inputs.parse_table``; written by ``smrlc tune``)
 
 Every error is a ``ConfigError`` naming the key and what is allowed, raised before any compute.
 """
@@ -72,6 +74,7 @@ SECTIONS = {
     "plant": None,  # depends on plant
     "nominal": None,
     "disturbance": set(Disturbance._fields),
+    "bound": None,  # smrlc_jax.bound_inputs.parse_table
 }
 
 
@@ -369,6 +372,10 @@ def from_dict(raw: dict, name: str = "config", base_dir: str | Path = ".") -> Co
         "plant": _plain(params),
         "nominal": _plain(nominal),
     }
+    if "bound" in raw:
+        from smrlc_jax import bound_inputs
+
+        resolved["bound"] = bound_inputs.parse_table(raw["bound"])
     if dist is not None:
         resolved["disturbance"] = {
             k: np.asarray(v).tolist() for k, v in dist._asdict().items() if v is not None

@@ -141,9 +141,12 @@ def histogram(
         b = bound["ultimate_bound"]
         ax.axvline(b, color="C3", lw=1.5)
         below = int(np.sum(np.asarray(norm) <= b))
+        inp = bound.get("inputs", {})
+        src = sorted({inp[k]["source"] for k in ("L0", "L1", "L2", "lambda_max_M") if k in inp})
         ax.text(
             b, ax.get_ylim()[1] * 0.9, f" {bound['convention']} bound {b:.3g}\n {below} of "
-            f"{np.size(norm)} below", color="C3", fontsize=8, va="top",
+            f"{np.size(norm)} below" + (f"\n L0-L2, λ_max(M): {', '.join(src)}" if src else ""),
+            color="C3", fontsize=8, va="top",
         )  # fmt: skip
         ax.set_xlim(0, max(ax.get_xlim()[1], 1.05 * b))
     elif bound is not None:

@@ -415,16 +415,29 @@ def lambda_max_M(cfg: SweepConfig) -> float:
 
 
 def theorem_bound(cfg: SweepConfig, gains: Gains, lam: float | None = None) -> dict | None:
-    """The ``[bound]`` table's ultimate bound for ``gains`` (``theorem.bound_report`` plus the
-    inputs), or None without a ``[bound]`` table. lam: λ_max(M) (default ``lambda_max_M``)."""
+    """The ``[bound]`` table's ultimate bound for ``gains`` (``bound_inputs.evaluate``: the
+    same number as ``smrlc bound`` for these constants, with Σ q_i δ_i in ε under the boundary
+    layer, and the inputs' sources and units), or None without a ``[bound]`` table. lam:
+    λ_max(M) where the table gives none (default ``lambda_max_M``)."""
     if cfg.bound is None:
         return None
-    from smrlc_jax import theorem
+    from smrlc_jax import bound_inputs as bi
 
-    lam = lambda_max_M(cfg) if lam is None else lam
-    inputs = theorem.BoundInputs(cfg.bound["L0"], cfg.bound["L1"], cfg.bound["L2"], lam)
-    rep = theorem.bound_report(theorem.bound(gains, inputs, cfg.bound["convention"]))
-    rep.update(L0=cfg.bound["L0"], L1=cfg.bound["L1"], L2=cfg.bound["L2"], lambda_max_M=lam)
+    consts = {k: bi.Constant(cfg.bound[k], "given", "sweep [bound]") for k in ("L0", "L1", "L2")}
+    if "lambda_max_M" in cfg.bound:
+        consts["lambda_max_M"] = bi.Constant(cfg.bound["lambda_max_M"], "given", "sweep [bound]")
+    else:
+        lam = lambda_max_M(cfg) if lam is None else lam
+        consts["lambda_max_M"] = bi.Constant(lam, "fitted", "over the trajectory, base plant")
+    exp = cfg.base.experiment
+    rep = bi.evaluate(
+        gains,
+        consts,
+        reaching=exp.reaching,
+        joint_units=exp.plant.joint_units,
+        convention=cfg.bound["convention"],
+    )
+    rep.update({k: c.value for k, c in consts.items()})
     rep["measure"] = "joint_error_norm (‖max_t|e_i|‖₂ over joints, rad and m mixed)"
     return rep
 

@@ -70,6 +70,27 @@ class BoundInputs(NamedTuple):
     layer_offset: jnp.ndarray = 0.0
 
 
+def layer_offset(gains: Gains, reaching: str):
+    """Σ_i q_i δ_i (W) for the boundary layer of Eq. 36 (``reaching = "boundary"``), else 0.
+
+    gains: ``Gains`` (n,) each, possibly traced (the sum is differentiable in Q and δ).
+    """
+    if reaching == "boundary":
+        return jnp.sum(jnp.asarray(gains.Q) * jnp.asarray(gains.delta))
+    return 0.0
+
+
+def inputs_for(gains: Gains, reaching: str, L0, L1, L2, lambda_max_M, sigma_s=None) -> BoundInputs:
+    """The ``BoundInputs`` of a controller: the Condition-3 constants and λ_max(M) as given, and
+    the boundary layer's Σ q_i δ_i (``layer_offset``) from the gains when the reaching law is
+    "boundary". The one place where the layer offset joins the constants (``smrlc bound``,
+    ``smrlc tune`` and ``smrlc sweep`` all come through here, by ``smrlc_jax.bound_inputs``).
+    Traceable in the gains."""
+    return BoundInputs(
+        L0, L1, L2, lambda_max_M, sigma_s, layer_offset=layer_offset(gains, reaching)
+    )
+
+
 @dataclass(frozen=True)
 class BoundResult:
     """The bound of one convention; a pytree (``convention`` is static), leaves scalars but R.

@@ -569,8 +569,8 @@ class BoundLoss:
     """The theorem's ultimate bound, convention ``sound`` (docs/theory.md §5), divided by ``unit``.
 
     L0, L1, L2: Condition 3 (‖d‖ ≤ L0 + L1‖ė‖ + L2‖e‖); lambda_max_M: λ_max(M) over the path.
-    Defaults are docs/theory.md §5's example values (L0 = 2, L1 = L2 = 0.1, λ_max(M) = 5), not a fit to
-    the plant. sigma_s: fix σ_S (None: optimised on the theorem's grid). Where no (c, σ_S) of
+    Defaults are ``bound_inputs.ILLUSTRATIVE``, docs/theory.md §5's example values (L0 = 2,
+    L1 = L2 = 0.1, λ_max(M) = 5), not a fit to the plant (reports label them "illustrative"). sigma_s: fix σ_S (None: optimised on the theorem's grid). Where no (c, σ_S) of
     the grid makes R_S positive definite the loss is ``infeasible_value`` +
     ``infeasible_slope``·max(0, −margin) (``feasibility_margin``, in 1/s): finite, and growing
     with the distance from feasibility, so that the gradient points back. With the boundary-layer
@@ -598,9 +598,9 @@ class BoundLoss:
         return self
 
     def inputs(self, gains: Gains, reaching: str) -> theorem.BoundInputs:
-        offset = jnp.sum(gains.Q * gains.delta) if reaching == "boundary" else 0.0
-        return theorem.BoundInputs(
-            self.L0, self.L1, self.L2, self.lambda_max_M, self.sigma_s, layer_offset=offset
+        """``theorem.inputs_for`` with these constants (traceable in the gains)."""
+        return theorem.inputs_for(
+            gains, reaching, self.L0, self.L1, self.L2, self.lambda_max_M, self.sigma_s
         )
 
 

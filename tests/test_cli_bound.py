@@ -63,7 +63,8 @@ def test_json_fitted_default_config_gives_no_bound(capsys, convention):
 def test_human_output_says_fitted_and_no_bound(capsys):
     assert main(["bound", *FIT]) == 0
     out = capsys.readouterr().out
-    assert "(fitted" in out and "fitted: L0, L1, L2, lambda_max_M" in out
+    assert "L0, L1, L2 fitted" in out and "fitted: L0, L1, L2, lambda_max_M" in out
+    assert "L0 = " in out and " N·m|N," in out and "λ_max(M) fitted (over the trajectory)" in out
     assert "The theorem gives no bound for these gains" in out
 
 
@@ -109,7 +110,9 @@ def test_lambda_and_gamma_change_the_fit_K_does_not(capsys):
 
 def test_partly_given_L_fits_the_rest(capsys):
     rep = _json(capsys, *FIT, "--L1", "0.1", "--L2", "0.1")
-    assert rep["inputs"]["L1"] == {"value": 0.1, "source": "given"}
+    assert rep["inputs"]["L1"] == {
+        "value": 0.1, "source": "given", "detail": "option", "unit": "N·m s/rad|N s/m"
+    }  # fmt: skip
     assert rep["inputs"]["L0"]["source"] == "fitted"
     assert rep["fitted"] == ["L0", "lambda_max_M"]
     assert rep["inputs"]["L0"]["value"] > 10  # the whole ‖d‖ on the box, about 28 N
@@ -133,6 +136,34 @@ def test_boundary_layer_offset_enters_epsilon(capsys, tmp_path):
     assert layer["inputs"]["layer_offset"]["value"] == pytest.approx(0.03)  # Σ q_i δ_i
     assert layer["epsilon"] == pytest.approx(sign["epsilon"] + 0.03)
     assert layer["inputs"]["delta"]["value"] == [0.01, 0.01, 0.01]
+
+
+def test_config_bound_table_is_used_with_its_sources(capsys, tmp_path):
+    """A config's [bound] table (as smrlc tune writes into tuned.toml) gives the constants with
+    the sources it records; options win over it and --refit fits instead."""
+    table = (
+        "\n[bound]\nL0 = 2.0\nL1 = 0.1\nL2 = 0.1\nlambda_max_M = 5.0\n"
+        '[bound.source]\nL0 = "illustrative"\nL1 = "illustrative"\nL2 = "given"\n'
+        'lambda_max_M = "fitted"\n'
+    )
+    path = tmp_path / "with_bound.toml"
+    path.write_text(config.DEFAULT_CONFIG.read_text() + table)
+    by_options = _json(capsys, *EXAMPLE_INPUTS)
+    rep = _json(capsys, "--config", str(path))
+    assert rep["ultimate_bound"] == by_options["ultimate_bound"] and rep["fit"] is None
+    sources = {k: rep["inputs"][k]["source"] for k in ("L0", "L1", "L2", "lambda_max_M")}
+    assert sources == {"L0": "illustrative", "L1": "illustrative", "L2": "given",
+                       "lambda_max_M": "fitted"}  # fmt: skip
+    over = _json(capsys, "--config", str(path), "--L0", "3")
+    assert over["inputs"]["L0"] == {"value": 3.0, "source": "given", "detail": "option",
+                                    "unit": "N·m|N"}  # fmt: skip
+    assert over["inputs"]["L1"]["source"] == "illustrative"
+    refit = _json(capsys, "--config", str(path), "--refit", *FIT)
+    assert refit["fitted"] == ["L0", "L1", "L2", "lambda_max_M"]
+    bad = tmp_path / "bad_bound.toml"
+    bad.write_text(config.DEFAULT_CONFIG.read_text() + '\n[bound]\nL0 = 2.0\nsource = "guessed"\n')
+    assert main(["bound", "--config", str(bad)]) == 2
+    assert "[bound].source.L0 = 'guessed'" in capsys.readouterr().err
 
 
 BAD = [

@@ -272,7 +272,7 @@ def _tune_summary():
         "loss_kind": "simulated",
         "report_batch": "train",
         "evaluations": {"train": {"before": ev, "after": {**ev, "loss": 0.5}}},
-        "bound_before": {"ultimate_bound": 3e-3},
+        "bound_before": {"ultimate_bound": 3e-3, "unit": "joint units (rad and m mixed)"},
         "bound_after": {"ultimate_bound": None},
         "provenance": {"jax": "x"},
     }
@@ -301,7 +301,7 @@ def test_show_reads_sweep_tune_and_reproduce_files(small_toml, tmp_path, capsys)
     results.write_json(tmp_path / "tune" / "summary.json", _tune_summary())
     assert main(["show", str(tmp_path / "tune" / "summary.json")]) == 0
     shown = capsys.readouterr().out
-    assert "before 1, tuned 0.5" in shown and "before 3 mm, after none" in shown
+    assert "before 1, tuned 0.5" in shown and "before 0.003 joint units (rad and m mixed), after none" in shown
 
     sim_out = tmp_path / "r.json"
     assert _simulate(small_toml, sim_out) == 0

@@ -123,6 +123,36 @@ def test_load_resolves_and_overrides(config_path):
         assert ex.samples >= 128 and ex.base.experiment.periods == 10
 
 
+def test_bound_of_a_boundary_layer_sweep_includes_the_layer_offset(tmp_path):
+    """ε of the sweep's bound is max(0, L0 − q_m)²/(2k_m) + Σ q_i δ_i under the boundary layer
+    (docs/theory.md §5), and the same number as ``smrlc bound`` gives for these constants."""
+    from smrlc_jax import bound_inputs
+
+    over = {f"overrides.{k}": v for k, v in SMALL.items()}
+    over["overrides.controller"] = {"reaching": "boundary"}
+    over["grid"] = {"gains.delta": [1.0, 3.0]}
+    over["bound"] = {"convention": "sound", "L0": 2.0, "L1": 0.1, "L2": 0.1, "lambda_max_M": 5.0}
+    cfg = sweep.load(_write(tmp_path, _small_sweep(**over)))
+    assert cfg.base.experiment.reaching == "boundary"
+    sign = bound_inputs.evaluate(
+        cfg.base.gains,
+        bound_inputs.illustrative(),
+        reaching="sign",
+        joint_units=cfg.base.experiment.plant.joint_units,
+    )
+    for point in cfg.points():
+        gains, _ = sweep.point_inputs(cfg, point)
+        rep = sweep.theorem_bound(cfg, gains)
+        Q, d, K = (np.asarray(x, np.float64) for x in (gains.Q, gains.delta, gains.K))
+        offset = float(np.sum(Q * d))
+        assert offset > 0.01
+        closed = max(0.0, 2.0 - Q.min()) ** 2 / (2 * K.min()) + offset
+        assert rep["epsilon"] == pytest.approx(closed, rel=1e-12)
+        assert rep["inputs"]["layer_offset"]["value"] == pytest.approx(offset, rel=1e-12)
+        assert rep["ultimate_bound"] > sign["ultimate_bound"]  # ε is larger, all else equal
+        assert {rep["inputs"][k]["source"] for k in bound_inputs.CONSTANTS} == {"given"}
+
+
 def test_point_inputs_scale_gains_and_amplitudes(config_path):
     cfg = sweep.load(config_path)
     point = cfg.points()[1]  # K × 0.5, torque × 2

@@ -364,9 +364,25 @@ def test_tune_command_lowers_the_loss_and_writes_a_loadable_config(tmp_path, cap
     np.testing.assert_allclose(tuned.gains.K, summary["tuned_gains"]["K"], rtol=1e-12)
     original = small_config().resolved
     assert tuned.resolved["experiment"] == {**original["experiment"], "name": "tuning_tuned"}
-    assert {k: v for k, v in tuned.resolved.items() if k not in ("gains", "experiment")} == {
-        k: v for k, v in original.items() if k not in ("gains", "experiment")
-    }
+    assert {
+        k: v for k, v in tuned.resolved.items() if k not in ("gains", "experiment", "bound")
+    } == {k: v for k, v in original.items() if k not in ("gains", "experiment")}
+    # tune's bound is `smrlc bound --config tuned.toml`'s: same number, same sources and units
+    printed = capsys.readouterr().out
+    after = summary["bound_after"]
+    assert after["ultimate_bound"] is not None  # the illustrative constants give one here
+    capsys.readouterr()
+    assert main(["bound", "--json", "--config", str(out / "tuned.toml")]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["ultimate_bound"] == pytest.approx(after["ultimate_bound"], rel=1e-12)
+    assert rep["unit"] == after["unit"] == "joint units (rad and m mixed)"
+    for k in ("L0", "L1", "L2", "lambda_max_M"):
+        assert rep["inputs"][k]["source"] == after["inputs"][k]["source"] == "illustrative"
+        assert rep["inputs"][k]["value"] == after["inputs"][k]["value"]
+        assert rep["inputs"][k]["unit"] == after["inputs"][k]["unit"]
+    assert rep["fitted"] == [] and rep["fit"] is None
+    assert f"after {after['ultimate_bound']:.4g} joint units (rad and m mixed)" in printed
+    assert "L0, L1, L2, λ_max(M) illustrative" in printed
     sim_out = tmp_path / "sim.json"
     assert main(["simulate", "--config", str(out / "tuned.toml"), "--out", str(sim_out)]) == 0
     # never over existing results without --force
@@ -402,6 +418,20 @@ def test_zero_steps_on_the_command_line_exits_2(tmp_path, capsys):
     rc = main(["tune", "--config", str(cfg_path), "--steps", "0", "--out", str(tmp_path / "o")])
     assert rc == 2
     assert "zero budget" in capsys.readouterr().err
+
+
+def test_bound_loss_defaults_are_the_illustrative_constants(tmp_path):
+    """Without [tune.bound] values the loss uses bound_inputs.ILLUSTRATIVE and the reports
+    label them so; values written there are "given"."""
+    from smrlc_jax import bound_inputs, cli_tune
+
+    d = tune.BoundLoss()
+    assert {k: getattr(d, k) for k in bound_inputs.CONSTANTS} == bound_inputs.ILLUSTRATIVE
+    setup = cli_tune.read_setup(_tiny_tuning(tmp_path, bound={"L0": 3.0})[0])
+    src = {k: c.source for k, c in setup.bound_constants.items()}
+    assert src == {"L0": "given", "L1": "illustrative", "L2": "illustrative",
+                   "lambda_max_M": "illustrative"}  # fmt: skip
+    assert setup.loss.bound.L0 == setup.bound_constants["L0"].value == 3.0
 
 
 def test_shipped_tuning_configs_validate():
