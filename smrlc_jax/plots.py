@@ -22,10 +22,13 @@ from smrlc_jax.results import write_atomic
 DPI = 120
 
 
-def _figure(nrows: int, ncols: int = 1, *, size=(8.0, 3.0)):
+def _figure(nrows: int, ncols: int = 1, *, size=(8.0, 3.0), sharex=False, sharey=False):
+    """A constrained-layout figure and its (nrows, ncols) axes. Axes that share a scale are
+    made shared here, before anything is drawn, so that the shared limits cover every panel's
+    data (sharing after drawing keeps one panel's limits and clips the others)."""
     fig = Figure(figsize=(size[0] * ncols, size[1] * nrows), layout="constrained")
     FigureCanvasAgg(fig)
-    axes = fig.subplots(nrows, ncols, squeeze=False)
+    axes = fig.subplots(nrows, ncols, squeeze=False, sharex=sharex, sharey=sharey)
     return fig, axes
 
 
@@ -49,11 +52,12 @@ def time_series(
     """Stacked panels of signals over time (Figs. 8, 9, 12 and torque comparisons).
 
     t: (K,) times (s); panels: [(panel title, {legend label: (K,) values})], one axis each,
-    sharing the time axis (and the value axis with ``sharey``); period: draw a faint line at
-    every multiple of it (period ends).
+    sharing the time axis (and, with ``sharey``, one value range that covers every panel);
+    period: draw a faint line at every multiple of it (period ends). Legends sit to the right
+    of the axes, where they hide no data.
     """
     t = np.asarray(t)
-    fig, axes = _figure(len(panels))
+    fig, axes = _figure(len(panels), size=(9.0, 3.0), sharex=True, sharey=bool(sharey))
     for ax, (name, series) in zip(axes[:, 0], panels, strict=True):
         for label, y in series.items():
             ax.plot(t, np.asarray(y), lw=0.7, label=label)
@@ -63,12 +67,8 @@ def time_series(
         ax.set_title(name, fontsize=10)
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="upper right")
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
     axes[-1, 0].set_xlabel(xlabel)
-    for ax in axes[:-1, 0]:
-        ax.sharex(axes[-1, 0])
-        if sharey:
-            ax.sharey(axes[-1, 0])
     if title:
         fig.suptitle(title, fontsize=10)
     return _save(fig, path)
@@ -82,26 +82,52 @@ def path_tracking(
     axis_labels: tuple[str, str],
     title: str | None = None,
     magnify: float | None = None,
+    t: np.ndarray | None = None,
+    marks: Sequence[int] = (),
 ) -> Path:
     """The tracked path against the desired one in a plane (Figs. 10, 11, 13, 14).
 
     desired, measured: (K, 2) coordinates in the plane (m). With ``magnify``, a second panel
-    draws desired + magnify × (measured − desired), so that sub-millimetre errors are visible.
+    draws desired + magnify × (measured − desired), so that sub-millimetre errors are visible
+    (its title and the axes say the factor). With ``t`` ((K,) times within the period, s), a
+    last panel draws the error ‖measured − desired‖ (mm) over time at true scale; ``marks``:
+    sample indices (e.g. a square's corners) marked in every panel.
     """
     d, m = np.asarray(desired), np.asarray(measured)
-    fig, axes = _figure(1, 2 if magnify else 1, size=(4.6, 4.4))
     views = [("true scale", m)]
     if magnify:
         views.append((f"error magnified ×{magnify:g}", d + magnify * (m - d)))
-    for ax, (name, shown) in zip(axes[0], views, strict=True):
+    ncols = len(views) + (t is not None)
+    fig, axes = _figure(1, ncols, size=(4.6, 4.4))
+    marks = [int(i) for i in marks]
+    for ax, (name, shown) in zip(axes[0], views, strict=False):
         ax.plot(d[:, 0], d[:, 1], "k--", lw=1.0, label="Desired")
         ax.plot(shown[:, 0], shown[:, 1], lw=1.0, label="Measured")
+        if marks:
+            ax.plot(d[marks, 0], d[marks, 1], "o", ms=6, mfc="none", color="C3", label="corners")
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_xlabel(axis_labels[0])
-        ax.set_ylabel(axis_labels[1])
+        ax.set_ylabel(
+            axis_labels[1] if name == "true scale" else f"{axis_labels[1]}, error ×{magnify:g}"
+        )
         ax.set_title(name, fontsize=10)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=8, loc="center")
+    if t is not None:
+        ax = axes[0, -1]
+        err = 1e3 * np.linalg.norm(m - d, axis=-1)
+        ax.plot(np.asarray(t), err, lw=1.0, color="C0")
+        for j, i in enumerate(marks):
+            ax.axvline(
+                np.asarray(t)[i], color="C3", lw=0.8, ls=":", label="corner" if j == 0 else None
+            )
+        ax.set_xlabel("t within the period (s)")
+        ax.set_ylabel("‖measured − desired‖ (mm)")
+        ax.set_title("error at true scale", fontsize=10)
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+        if marks:
+            ax.legend(fontsize=8, loc="upper right")
     if title:
         fig.suptitle(title, fontsize=10)
     return _save(fig, path)
@@ -131,6 +157,73 @@ def per_period(
         ax.set_title(name, fontsize=10)
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return _save(fig, path)
+
+
+# --- smrlc tune ------------------------------------------------------------------------------
+
+
+def optimiser_trace(
+    steps: np.ndarray,
+    panels: Sequence[tuple[str, str, Mapping[str, np.ndarray]]],
+    path: str | Path,
+    *,
+    title: str | None = None,
+    xlabel: str = "optimiser step",
+) -> Path:
+    """Quantities per optimiser step (tune's ``loss.png`` and ``gains.png``), one panel each.
+
+    steps: (K,) step numbers; panels: [(panel title, y-axis label, {legend label: (K,) values})].
+    Steps are whole numbers, so the ticks are too; points are marked (a run may have few).
+    """
+    steps = np.asarray(steps, dtype=np.float64)
+    fig, axes = _figure(len(panels), size=(8.0, 2.8))
+    for ax, (name, ylabel, series) in zip(axes[:, 0], panels, strict=True):
+        for label, y in series.items():
+            ax.plot(steps, np.asarray(y, dtype=np.float64), lw=1.0, marker="o", ms=3, label=label)
+        ax.set_title(name, fontsize=10)
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        ax.xaxis.get_major_locator().set_params(integer=True)
+        if len(series) > 1 or next(iter(series), "") != ylabel:
+            ax.legend(fontsize=8, loc="best")
+        ax.set_xlabel(xlabel)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return _save(fig, path)
+
+
+def overlay(
+    curves: Sequence[tuple[str, np.ndarray, np.ndarray, Mapping]],
+    path: str | Path,
+    *,
+    xlabel: str,
+    ylabel: str,
+    title: str | None = None,
+    note: str | None = None,
+    log: bool = False,
+) -> Path:
+    """Several curves on one pair of axes (tune's ``random_search.png``: the gradient run and
+    the random search against the same cost axis).
+
+    curves: [(legend label, (K,) x, (K,) y, matplotlib line keywords)]; note: a line of small
+    text under the axes (what is and is not comparable); log: logarithmic y.
+    """
+    fig, axes = _figure(1, size=(8.0, 4.2))
+    ax = axes[0, 0]
+    for label, x, y, style in curves:
+        ax.plot(np.asarray(x, np.float64), _finite(y), label=label, **{"lw": 1.0, **style})
+    if log:
+        ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8, loc="best")
+    if note:
+        fig.text(0.01, 0.0, note, fontsize=7, va="bottom", ha="left", wrap=True)
+        fig.get_layout_engine().set(rect=(0, 0.06, 1, 0.94))
     if title:
         fig.suptitle(title, fontsize=10)
     return _save(fig, path)
@@ -178,8 +271,20 @@ def error_per_period(
     ncols = n + (1 if ee else 0)
     fig, axes = _figure(1, ncols, size=(4.2, 3.4))
     colours = {label: f"C{i % 10}" for i, label in enumerate(runs)}
+    P = max(len(r["max_abs_error"]) for r in runs.values())
+
+    def finish(ax, finite_any: bool):
+        if finite_any:
+            ax.set_yscale("log")
+        else:
+            ax.text(0.5, 0.5, "no finite value\n(diverged)", transform=ax.transAxes,
+                    ha="center", va="center", color="C3")  # fmt: skip
+            ax.set_yticks([])
+        ax.set_xlim(0.5, P + 0.5)
+
     for j, (ax, name, unit) in enumerate(zip(axes[0], joint_names, joint_units, strict=False)):
         k, shown = joint_scale(unit)
+        seen = False
         for label, r in runs.items():
             mx = k * _finite(r["max_abs_error"])[:, j]
             rms = k * _finite(r["rms_error"])[:, j]
@@ -187,7 +292,8 @@ def error_per_period(
             c = colours[label]
             ax.plot(x, mx, color=c, marker="o", ms=3, lw=1.0, label=f"{label}: max|e|")
             ax.plot(x, rms, color=c, marker="s", ms=3, lw=1.0, ls="--", label=f"{label}: RMS e")
-        ax.set_yscale("log")
+            seen = seen or bool(np.isfinite(mx).any())
+        finish(ax, seen)
         ax.set_xlabel("period")
         ax.set_ylabel(f"error of {name} ({shown})")
         ax.set_title(f"joint {name}", fontsize=10)
@@ -195,10 +301,12 @@ def error_per_period(
         ax.xaxis.get_major_locator().set_params(integer=True)
     if ee:
         ax = axes[0, n]
+        seen = False
         for label, y in ee.items():
             y = _finite(y)
             ax.plot(np.arange(1, y.shape[0] + 1), y, color=colours[label], marker="o", ms=3, lw=1.0)
-        ax.set_yscale("log")
+            seen = seen or bool(np.isfinite(y).any())
+        finish(ax, seen)
         ax.set_xlabel("period")
         ax.set_ylabel("end-effector max error (mm)")
         ax.set_title("end effector (position, 2-norm)", fontsize=10)
@@ -269,6 +377,8 @@ def simulate_figures(rec: Mapping, trace, out: str | Path) -> list[Path]:
     pp = rec["per_period"]
     label = rec["controller"] + (f" ({rec['learning_law']})" if rec.get("learning_law") else "")
     head = f"{out.stem}: {label}, reaching {rec['reaching']}"
+    if rec.get("diverged"):
+        head += " (DIVERGED: not a result)"
     ee = {label: pp["ee_max_error_mm"]} if "ee_max_error_mm" in pp else None
     paths = [
         error_per_period(

@@ -351,3 +351,31 @@ def test_nonnegative_noise_std_is_accepted():
         horizon=2.0,
     )
     assert spec.torque_noise_std is not None and spec.meas_noise_std is not None
+
+
+def test_error_figure_of_a_diverged_run(tmp_path):
+    """All-null periods (a run that blew up in period 1: a log axis with no finite value used to
+    raise in matplotlib) draw, alone and beside a run that diverges later."""
+    import matplotlib.image as mpimg
+
+    from smrlc_jax import plots
+
+    nulls = {"max_abs_error": [[None, None]] * 2, "rms_error": [[None, None]] * 2}
+    later = {
+        "max_abs_error": [[1e-3, 2e-3], [None, None]],
+        "rms_error": [[5e-4, 1e-3], [None, None]],
+    }
+    for runs in ({"blew up": nulls}, {"blew up": nulls, "later": later}):
+        path = plots.error_per_period(runs, ["q1", "R"], ["rad", "m"], tmp_path / "e.png")
+        assert mpimg.imread(path).shape[0] > 200
+    rec = {
+        "joint_names": ["q1", "R"],
+        "joint_units": ["rad", "m"],
+        "per_period": nulls,
+        "controller": "pd",
+        "reaching": "sign",
+        "diverged": True,
+        "dt": 1e-3,
+    }
+    (path,) = plots.simulate_figures(rec, None, tmp_path / "d.json")
+    assert path.name == "d_error.png" and path.is_file()
