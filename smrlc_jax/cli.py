@@ -33,9 +33,11 @@ def _parser() -> argparse.ArgumentParser:
         prog="smrlc",
         description="Sliding-mode repetitive learning control (Liu & Lee 2000) in JAX.",
     )
-    ap.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    ap.add_argument("--version", action=_VersionAction, help="print the version and exit")
     sub = ap.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("simulate", help="run one closed-loop simulation, print per-period errors")
+    p = sub.add_parser(
+        "simulate", help="run one closed-loop simulation: per-period errors, JSON and figures"
+    )
     _add_common(p)
     p.add_argument("--controller", choices=choices.CONTROLLERS, help="feedback law")
     p.add_argument(
@@ -67,6 +69,20 @@ def _parser() -> argparse.ArgumentParser:
         sp = sub.add_parser(name, help=help_)
         mod.add_arguments(sp)
     return ap
+
+
+class _VersionAction(argparse.Action):
+    """``--version``, looked up only when asked for (importlib.metadata scans the installed
+    distributions: ~50 ms that every other command line would pay)."""
+
+    def __init__(
+        self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None
+    ):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"{parser.prog} {_version()}")
+        parser.exit()
 
 
 def _version() -> str:
