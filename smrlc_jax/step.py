@@ -130,24 +130,28 @@ def command(lp: Loop, qm, s, e, e_dot, x: Inputs, w_hat):
     return u
 
 
+LOOPED_STEPS = 64
+"""Torque steps up to this many are summed one by one in every backend (the fused kernel's
+order, so both round alike); more (held torque noise) as one reduction, XLA only."""
+
+
 def disturbance_torque(dist, x: Inputs, ref):
     """d_ext(t_k) (N·m or N), in the form of ``ref``: the periodic torque, the white torque
-    noise and the torque steps switched on by time t. Zeros without a disturbance."""
+    noise and the torque steps switched on by time t. Zeros without a disturbance.
+
+    Sums run in the same order in both forms: a quantised sensor turns a last-bit difference
+    of the torque into a jump of one encoder count, so the backends must round alike."""
     d = J.zeros_like(ref)
     if dist.periodic_cos is not None:
-        if J.is_joints(ref):  # (H,) rows of Joints: a sum over harmonics per joint
-            for h in range(len(dist.periodic_cos)):
-                d = d + (x.cos[h] * dist.periodic_cos[h] + x.sin[h] * dist.periodic_sin[h])
-        else:
-            d = d + jnp.sum(
-                x.cos[:, None] * dist.periodic_cos + x.sin[:, None] * dist.periodic_sin, axis=0
-            )
+        for h in range(len(dist.periodic_cos)):  # (H, n): rows are per-joint values
+            d = d + (x.cos[h] * dist.periodic_cos[h] + x.sin[h] * dist.periodic_sin[h])
     if dist.torque_noise_std is not None:
         d = d + dist.torque_noise_std * x.torque_noise
     if dist.step_times is not None:
-        if J.is_joints(ref):
-            for j in range(len(dist.step_times)):
-                on = (x.t >= dist.step_times[j]).astype(d[0].dtype)
+        n_steps = len(dist.step_times)
+        if n_steps <= LOOPED_STEPS:
+            for j in range(n_steps):
+                on = jnp.asarray(x.t >= dist.step_times[j]).astype(jnp.result_type(ref[0]))
                 d = d + on * dist.step_torques[j]
         else:
             on = x.t >= dist.step_times  # (J,)
