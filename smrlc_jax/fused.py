@@ -35,6 +35,7 @@ from jax.experimental import pallas as pl
 from smrlc_jax import joints as J
 from smrlc_jax import noise
 from smrlc_jax import trajectory as traj
+from smrlc_jax.backend import _DIST_RANKS
 from smrlc_jax.control.learning import tables as learning_tables
 from smrlc_jax.control.learning import update_coefficients
 from smrlc_jax.disturbance import NO_DISTURBANCE, Disturbance
@@ -45,18 +46,6 @@ from smrlc_jax.step import LOOPED_STEPS, Acc, Carry, Inputs, Loop, measure, step
 MAX_STEPS = LOOPED_STEPS
 """Most torque steps per rollout the kernel checks every Δt (held torque noise of more levels
 runs on the XLA backend)."""
-
-_DIST_RANKS = {
-    "q0_offset": 1,
-    "periodic_cos": 2,
-    "periodic_sin": 2,
-    "torque_noise_std": 1,
-    "step_times": 1,
-    "step_torques": 2,
-    "meas_noise_std": 1,
-    "quantization": 1,
-}
-"""Rank of each ``Disturbance`` field for one rollout (a batched field has one more axis)."""
 
 
 class FusedOptions(NamedTuple):

@@ -169,7 +169,25 @@ exp = _elementwise(jnp.exp)
 sqrt = _elementwise(jnp.sqrt)
 cos = _elementwise(jnp.cos)
 sin = _elementwise(jnp.sin)
-round = _elementwise(jnp.round)  # noqa: A001
+
+
+def _round_half_even(x):
+    """``jnp.round`` (half to even) from floor and compares, exact in floating point (Triton
+    has no rounding primitive)."""
+    f = jnp.floor(x)
+    d = x - f  # exact: f ≤ x < f + 1
+    odd = (f - 2.0 * jnp.floor(0.5 * f)) != 0
+    up = (d > 0.5) | ((d == 0.5) & odd)
+    return jnp.where(up, f + 1.0, f)
+
+
+def round(x):  # noqa: A001
+    """Round half to even per joint (``jnp.round`` for an array)."""
+    if isinstance(x, Joints):
+        return jmap(_round_half_even, x)
+    return jnp.round(x)
+
+
 where = _elementwise(jnp.where)
 
 

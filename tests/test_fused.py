@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from smrlc_jax import fused
+from smrlc_jax.backend import _DIST_RANKS
 from smrlc_jax.disturbance import Disturbance, StribeckParams, with_stribeck
 from smrlc_jax.fused import check_supported, default_interpret, simulate_fused
 from smrlc_jax.plants import PLANTS
@@ -198,7 +198,7 @@ def test_triton_lowering(base, controller):
     exp = dataclasses.replace(base.experiment, controller=controller)
     opt = fused.FusedOptions(block_size=128, interpret=False)
     lowered = fused._simulate_fused.trace(
-        exp, opt, base.gains, _params(base, 200), base.nominal_params, None
+        exp, opt, base.gains, _params(base, 200), base.nominal_params, None, None, None
     ).lower(lowering_platforms=("cuda",))
     assert "triton" in lowered.as_text()
 
@@ -250,7 +250,7 @@ def _vmap_all(exp, gains, params, nominal, dist, keys):
     )
     d_axes = Disturbance(
         **{
-            f: (None if v is None else (0 if np.ndim(v) > fused._DIST_RANKS[f] else None))
+            f: (None if v is None else (0 if np.ndim(v) > _DIST_RANKS[f] else None))
             for f, v in dist._asdict().items()
         }
     )
@@ -324,9 +324,39 @@ def test_noise_draws_the_same_per_step_and_per_block():
         noise.normal_block(k0, k1, jnp.uint32(0), (40000, 3), noise.MEASUREMENT, 3, jnp.float32)
     )
     assert abs(z.mean()) < 0.02 and abs(z.var() - 1) < 0.02
-    assert 0.003 < np.mean(np.abs(z) > 3) < 0.0037  # P(|z| > 3) = 0.0027 ± sampling
+    assert 0.0021 < np.mean(np.abs(z) > 3) < 0.0033  # P(|z| > 3) = 0.0027, ± 4σ of sampling
     t = np.asarray(
         noise.normal_block(k0, k1, jnp.uint32(0), (40000, 3), noise.TORQUE, 3, jnp.float32)
     )
     assert abs(np.corrcoef(z[:, 0], t[:, 0])[0, 1]) < 0.02
     assert abs(np.corrcoef(z[:, 0], z[:, 1])[0, 1]) < 0.02
+
+
+@pytest.mark.skipif(not _cross_lowering_available(), reason="needs a GPU or jaxlib ≤ 0.10.2")
+@pytest.mark.parametrize("plant_name", ["rtz", "planar2"])
+def test_triton_lowering_every_disturbance(base, plant_name):
+    """With every disturbance, the Stribeck plant and the in-kernel noise generator (uint32
+    arithmetic), the kernel still lowers to Triton."""
+    from smrlc_jax import config, fused
+
+    plant = with_stribeck(PLANTS[plant_name])
+    n = plant.n_dof
+    exp = dataclasses.replace(base.experiment, plant=plant)
+    if plant_name == "planar2":
+        exp = dataclasses.replace(
+            config.load("data/experiments/planar2_circle.toml").experiment, plant=plant
+        )
+    p0 = PLANTS[plant_name].default_params()
+    params = StribeckParams(p0, jnp.full((200, n), 0.3), jnp.full((n,), 0.02))
+    dist = _all_disturbances(n, 200)
+    keys = jax.random.split(jax.random.key(0), 200)
+    gains = (
+        base.gains
+        if plant_name == "rtz"
+        else config.load("data/experiments/planar2_circle.toml").gains
+    )
+    opt = fused.FusedOptions(block_size=128, interpret=False)
+    lowered = fused._simulate_fused.trace(exp, opt, gains, params, None, dist, keys, None).lower(
+        lowering_platforms=("cuda",)
+    )
+    assert "triton" in lowered.as_text()

@@ -1,0 +1,172 @@
+"""One entry point for a batch of closed-loop runs, on either backend (as MJX's ``impl``).
+
+``xla``: ``jax.vmap`` of ``smrlc_jax.sim.simulate`` (every plant, traces, gradients).
+``fused``: the Pallas kernel of ``smrlc_jax.fused`` (closed-form plants, forward only; on a
+GPU, several times the XLA path's throughput; interpret mode elsewhere, for tests).
+``auto``: the fused kernel on a GPU when the experiment is supported and the batch is at least
+``FUSED_MIN_BATCH``, XLA otherwise. Both run the same step functions (``smrlc_jax.step``) and
+draw the same noise, so a result does not depend on the backend beyond rounding.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import numpy as np
+
+from smrlc_jax.disturbance import Disturbance
+
+BACKENDS = ("auto", "xla", "fused")
+
+FUSED_MIN_BATCH = 1024
+"""Smallest batch for which ``auto`` takes the fused kernel on a GPU. A block of the kernel is
+128 rollouts and an H100 has 132 SMs, so below about a thousand rollouts most of the chip
+idles; benchmarks/bench_fused.py measures the crossover (benchmarks/RESULTS.md)."""
+
+
+class Choice(NamedTuple):
+    """The backend a call ran on, and why (for ``provenance`` in results files)."""
+
+    backend: str  # 'xla' or 'fused'
+    requested: str  # what the caller asked for
+    reason: str
+
+
+def on_gpu() -> bool:
+    return jax.default_backend() in ("gpu", "cuda", "rocm")
+
+
+def check_backend(backend: str) -> None:
+    if backend not in BACKENDS:
+        raise ValueError(f"backend = {backend!r}; allowed: {list(BACKENDS)}")
+
+
+def choose(exp, disturbance: Disturbance | None = None, batch: int | None = None, *,
+           backend: str = "auto") -> Choice:  # fmt: skip
+    """Which backend runs ``exp`` (a ``sim.Experiment``) on ``batch`` rollouts.
+
+    ``fused`` on an experiment the kernel does not support raises ``ValueError`` naming the
+    option and what to use instead; ``auto`` falls back to XLA and says why."""
+    from smrlc_jax import fused
+
+    check_backend(backend)
+    if backend == "xla":
+        return Choice("xla", backend, "requested")
+    problems = fused.unsupported(exp, disturbance)
+    if backend == "fused":
+        if problems:
+            raise ValueError(
+                "backend = 'fused' does not run this experiment: "
+                + "; ".join(problems)
+                + ". Use backend = 'xla' (or 'auto', which falls back to it)"
+            )
+        return Choice("fused", backend, "requested")
+    if problems:
+        return Choice("xla", backend, "fell back: " + "; ".join(problems))
+    if not on_gpu():
+        return Choice(
+            "xla", backend, f"fell back: no GPU (default backend {jax.default_backend()!r})"
+        )
+    if batch is not None and batch < FUSED_MIN_BATCH:
+        return Choice(
+            "xla", backend, f"fell back: batch {batch} < FUSED_MIN_BATCH = {FUSED_MIN_BATCH}"
+        )
+    return Choice("fused", backend, "GPU, supported experiment, large batch")
+
+
+def _rank_axes(tree, base):
+    """in_axes for ``jax.vmap``: 0 where a leaf has one more axis than its unbatched form."""
+    return jax.tree_util.tree_map(lambda x, r: 0 if np.ndim(x) == r + 1 else None, tree, base)
+
+
+_DIST_RANKS = {
+    "q0_offset": 1,
+    "periodic_cos": 2,
+    "periodic_sin": 2,
+    "torque_noise_std": 1,
+    "step_times": 1,
+    "step_torques": 2,
+    "meas_noise_std": 1,
+    "quantization": 1,
+}
+"""Rank of each ``Disturbance`` field for one run (a batched field has one more axis)."""
+
+
+def _dist_axes(dist: Disturbance | None):
+    if dist is None:
+        return None
+    return Disturbance(
+        **{
+            f: None if v is None else (0 if np.ndim(v) == _DIST_RANKS[f] + 1 else None)
+            for f, v in dist._asdict().items()
+        }
+    )
+
+
+def _key_batched(key) -> bool:
+    typed = jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
+    return np.ndim(key) == (1 if typed else 2)
+
+
+def batch_size(exp, gains, plant_params, nominal_params=None, disturbance=None, key=None) -> int:
+    """B of a batch: the leading axis of every leaf that has one more axis than for one run."""
+    base = [np.ndim(x) for x in jax.tree_util.tree_leaves(exp.plant.default_params())]
+    pairs = [(x, 1) for x in jax.tree_util.tree_leaves(gains)]
+    for tree in (plant_params, nominal_params):
+        if tree is not None:
+            pairs += list(zip(jax.tree_util.tree_leaves(tree), base, strict=True))
+    if disturbance is not None:
+        pairs += [(v, _DIST_RANKS[f]) for f, v in disturbance._asdict().items() if v is not None]
+    sizes = {int(np.shape(x)[0]) for x, r in pairs if np.ndim(x) == r + 1}
+    if key is not None and _key_batched(key):
+        sizes.add(int(np.shape(key)[0]))
+    if len(sizes) > 1:
+        raise ValueError(f"batched inputs disagree on the batch size: {sorted(sizes)}")
+    return sizes.pop() if sizes else 1
+
+
+@functools.partial(jax.jit, static_argnames=("exp", "axes", "B"))
+def _vmapped(exp, axes, B, gains, plant_params, nominal_params, disturbance, key, init_coeffs):
+    from smrlc_jax.sim import simulate
+
+    return jax.vmap(lambda *a: simulate(exp, *a), in_axes=axes, axis_size=B)(
+        gains, plant_params, nominal_params, disturbance, key, init_coeffs
+    )
+
+
+def simulate_batch(
+    exp,
+    gains,
+    plant_params,
+    nominal_params=None,
+    disturbance: Disturbance | None = None,
+    key=None,
+    init_coeffs=None,
+    *,
+    backend: str = "auto",
+):
+    """A batch of runs of ``exp``: each input leaf shared (its shape for one run) or batched
+    with a leading axis B; key one key or (B,) keys. Returns (``SimResult`` with a leading batch
+    axis B, ``Choice``). ``backend``: 'auto' | 'xla' | 'fused' (see the module docstring)."""
+    from smrlc_jax import fused
+
+    B = batch_size(exp, gains, plant_params, nominal_params, disturbance, key)
+    choice = choose(exp, disturbance, B, backend=backend)
+    if choice.backend == "fused":
+        res = fused.simulate_fused(
+            exp, gains, plant_params, nominal_params, disturbance, key, init_coeffs
+        )
+        return res, choice
+    base = jax.tree_util.tree_map(np.ndim, exp.plant.default_params())
+    axes = (
+        jax.tree_util.tree_map(lambda x: 0 if np.ndim(x) == 2 else None, gains),
+        _rank_axes(plant_params, base),
+        None if nominal_params is None else _rank_axes(nominal_params, base),
+        _dist_axes(disturbance),
+        0 if key is not None and _key_batched(key) else None,
+        0 if init_coeffs is not None and np.ndim(init_coeffs) == 3 else None,
+    )
+    res = _vmapped(exp, axes, B, gains, plant_params, nominal_params, disturbance, key, init_coeffs)
+    return res, choice
