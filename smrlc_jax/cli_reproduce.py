@@ -235,8 +235,11 @@ def simulate_all(jobs: list[tuple], n_jobs: int | None = None) -> list:
 
 
 def _magnification(desired: np.ndarray, measured: np.ndarray) -> float | None:
-    """A 1-2-5 factor that makes the largest error about a tenth of the path's size, or None."""
-    err = float(np.max(np.linalg.norm(measured - desired, axis=-1)))
+    """A 1-2-5 factor that makes the typical error (the 90th percentile over the period) about
+    a tenth of the path's size, or None when that needs less than ×2. Sized on the largest
+    error instead, one start-up excursion would leave the rest (a square's corners, claim 6)
+    too small to see; the largest is then magnified to a fraction of the path, still visible."""
+    err = float(np.percentile(np.linalg.norm(measured - desired, axis=-1), 90))
     size = float(np.max(np.ptp(desired, axis=0)))
     if not (np.isfinite(err) and err > 0):
         return None
@@ -283,8 +286,9 @@ def make_figures(fig_dir: Path, runs: dict, full: dict, paper: dict) -> list[Pat
                 smc_vs_smrlc(name, "e", iz, 1e3),
                 fig_dir / f"fig{int(fig_no):02d}_{name}_z_error.png",
                 ylabel="e_Z (mm)",
-                title=f"Fig. {fig_no} ({name}): {cap[fig_no]}",
+                title=f"Fig. {fig_no} ({name}): {cap[fig_no]}\n(a) and (b) on one y-scale",
                 period=r.T,
+                sharey=True,
             )
         )
     files.append(
@@ -293,8 +297,9 @@ def make_figures(fig_dir: Path, runs: dict, full: dict, paper: dict) -> list[Pat
             smc_vs_smrlc("circle", "s", iR, 1e3),
             fig_dir / "fig09_circle_sliding_R.png",
             ylabel="s_R (mm/s)",
-            title=f"Fig. 9 (circle): {cap['9']}",
+            title=f"Fig. 9 (circle): {cap['9']}\n(a) and (b) on one y-scale",
             period=c["smrlc"].T,
+            sharey=True,
         )
     )
     for name, first, fifth in (("circle", "10", "11"), ("square", "13", "14")):
@@ -304,6 +309,14 @@ def make_figures(fig_dir: Path, runs: dict, full: dict, paper: dict) -> list[Pat
         P = f["p"].shape[0]
         d = f["p_d"][:, ax]
         magnify = _magnification(d, f["p"][0][:, ax])  # the same for both, so they compare
+        rd = runs[name]["smrlc"]
+        t_in = np.arange(d.shape[0]) * rd.dt
+        corners = [int(round(tc / rd.dt)) % d.shape[0] for tc in rd.corner_times]
+        shown = (
+            f"; middle: error ×{magnify:g}; right: error at true scale"
+            if magnify
+            else "; right: error at true scale"
+        )
         for fig_no, period in ((first, 1), (fifth, min(5, P))):
             m = f["p"][period - 1][:, ax]
             note = (
@@ -317,8 +330,10 @@ def make_figures(fig_dir: Path, runs: dict, full: dict, paper: dict) -> list[Pat
                     m,
                     fig_dir / f"fig{fig_no}_{name}_{f['plane']}_period{period}.png",
                     axis_labels=labels,
-                    title=f"Fig. {fig_no}: {cap[fig_no]}{note}; SMRLC, period {period}",
+                    title=f"Fig. {fig_no}: {cap[fig_no]}{note}\nSMRLC, period {period}{shown}",
                     magnify=magnify,
+                    t=t_in,
+                    marks=corners,
                 )
             )
     files.append(
@@ -348,7 +363,8 @@ def make_figures(fig_dir: Path, runs: dict, full: dict, paper: dict) -> list[Pat
             ],
             fig_dir / "boundary_layer_torque_R.png",
             ylabel="u_R (N)",
-            title="Circle, last period: R-axis force with and without the boundary layer (claim 9)",
+            title="Circle, last period: R-axis force with and without the boundary layer "
+            "(claim 9)\nboth panels on one y-range, which covers both",
             xlabel="t within the period (s)",
             sharey=True,
         )

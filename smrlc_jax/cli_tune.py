@@ -587,33 +587,48 @@ def _cost_multiple(problem, theta, delta, repeats: int = 3) -> tuple[float, floa
     return g, f, g / f if f > 0 else math.nan
 
 
-def _plots(out: Path, setup: Setup, problem, res, evs: dict, rs) -> list[Path]:
+def _loss_unit(setup: Setup) -> str:
+    """What one unit of the loss is: the error ÷ [tune.<kind>].unit (1e-3: mm or mrad)."""
+    if setup.loss.kind == "mix":
+        return "weighted sum of the simulated and bound losses"
+    u = setup.loss.simulated.unit if setup.loss.kind == "simulated" else setup.loss.bound.unit
+    return "mm or mrad" if u == 1e-3 else f"error ÷ {u:g} m or rad"
+
+
+def _plots(out: Path, setup: Setup, problem, res, evs: dict, rs, multiple=None) -> list[Path]:
     from smrlc_jax import plots
 
     files = []
     hist = [h for h in res.history if h["accepted"]]
     steps = np.array([h["step"] for h in hist], dtype=float)
+    sur_on = problem.uses_surrogate
+    law = "surrogate law s/(|s|+δ_t)" if sur_on else f"user's law ({problem.experiment.reaching})"
+    theta = "log-gains" if setup.transform == "log" else f"{setup.transform}-transformed gains"
     if steps.size:
-        panels = [("training loss (surrogate law)", {"loss": np.array([h["loss"] for h in hist])})]
-        panels.append(("gradient norm (θ)", {"‖∇L‖": np.array([h["grad_norm"] for h in hist])}))
+        panels = [
+            (f"training loss ({law})", f"L ({_loss_unit(setup)})",
+             {"L": np.array([h["loss"] for h in hist])}),
+            (f"gradient norm over θ ({theta})", "‖∇_θ L‖",
+             {"‖∇_θ L‖": np.array([h["grad_norm"] for h in hist])}),
+        ]  # fmt: skip
         files.append(
-            plots.time_series(
-                steps, panels, out / "loss.png", ylabel="", xlabel="optimiser step",
-                title=f"{setup.name}: loss and gradient norm",
+            plots.optimiser_trace(
+                steps, panels, out / "loss.png", title=f"{setup.name}: loss and gradient norm"
             )
-        )  # fmt: skip
+        )
         names = problem.experiment.plant.joint_names
         gp = []
         for k in setup.free:
             g0 = np.asarray(getattr(setup.cfg.gains, k), float)
             vals = np.array([h["gains"][k] for h in hist]) / g0
-            gp.append((k, {j: vals[:, i] for i, j in enumerate(names)}))
+            gp.append((k, f"{k} / initial {k}", {j: vals[:, i] for i, j in enumerate(names)}))
         files.append(
-            plots.time_series(
-                steps, gp, out / "gains.png", ylabel="gain / initial", xlabel="optimiser step",
-                title=f"{setup.name}: free gains over the iterations",
+            plots.optimiser_trace(
+                steps, gp, out / "gains.png", title=f"{setup.name}: free gains over the iterations"
             )
-        )  # fmt: skip
+        )
+    if rs is not None:
+        files.append(_search_plot(out, setup, res, rs, multiple, law, sur_on))
     key = "heldout" if "heldout" in evs else "train"
     units = problem.experiment.plant.joint_units
     scale = 1e3
@@ -631,16 +646,51 @@ def _plots(out: Path, setup: Setup, problem, res, evs: dict, rs) -> list[Path]:
             title=f"{setup.name}: per-period RMS error on the {key} batch, user's law",
         )
     )  # fmt: skip
-    if rs is not None:
-        best = np.array([h["best"] if h["best"] is not None else np.nan for h in rs.history])
-        files.append(
-            plots.time_series(
-                np.arange(best.size, dtype=float),
-                [("random search: best loss so far (user's law)", {"best": best})],
-                out / "random_search.png", ylabel="loss", xlabel="candidate",
-            )
-        )  # fmt: skip
     return files
+
+
+def _search_plot(out: Path, setup: Setup, res, rs, multiple, law: str, sur_on: bool) -> Path:
+    """random_search.png: the random search and the gradient run on one cost axis, in forward
+    passes of the training loss (a gradient step costs ``multiple`` of them, as measured)."""
+    from smrlc_jax import plots
+
+    k = multiple if multiple and math.isfinite(multiple) else 1.0
+    hist = res.history
+    x_grad = k * np.array([h["step"] + 1 for h in hist], dtype=float)
+    acc = np.array([h["accepted"] for h in hist], bool)
+    loss = np.array([h["loss"] if h["accepted"] else np.nan for h in hist], dtype=float)
+    user = [(x, h["user_law_loss"]) for x, h in zip(x_grad, hist, strict=True)
+            if h.get("user_law_loss") is not None]  # fmt: skip
+    x_rs = np.arange(1, len(rs.history) + 1, dtype=float)
+    cand = np.array([np.nan if h["loss"] is None else h["loss"] for h in rs.history], float)
+    best = np.array([np.nan if h["best"] is None else h["best"] for h in rs.history], float)
+    curves = [
+        ("random search: each candidate (user's law)", x_rs, cand,
+         {"ls": "none", "marker": ".", "ms": 4, "color": "C1", "alpha": 0.5}),
+        ("random search: best so far (user's law)", x_rs, best,
+         {"color": "C1", "drawstyle": "steps-post", "lw": 1.5}),
+        (f"gradient run: training loss ({law})", x_grad[acc], loss[acc],
+         {"color": "C0", "marker": "o", "ms": 3}),
+    ]  # fmt: skip
+    if user and sur_on:
+        ux, uy = np.array(user, dtype=float).T
+        curves.append(
+            ("gradient run: user's law at the steps checked", ux, uy,
+             {"color": "C0", "ls": "none", "marker": "s", "ms": 6, "mfc": "none"})
+        )  # fmt: skip
+    note = (
+        f"Cost: forward passes of the training loss; a gradient step counts {k:.2g} (measured "
+        f"value-and-gradient ÷ forward time). Budget: {setup.budget}."
+        + (" The surrogate and the user's law are different losses: compare the squares and "
+           "the random search." if sur_on else "")
+    )  # fmt: skip
+    values = np.concatenate([cand[np.isfinite(cand)], loss[acc & np.isfinite(loss)]])
+    log = values.size > 1 and np.all(values > 0) and values.max() / values.min() > 20
+    return plots.overlay(
+        curves, out / "random_search.png", xlabel="cost (forward passes of the training loss)",
+        ylabel=f"training loss L ({_loss_unit(setup)})", log=bool(log), note=note,
+        title=f"{setup.name}: random search against the gradient run, training batch",
+    )  # fmt: skip
 
 
 def run(args) -> int:
@@ -784,7 +834,7 @@ def run(args) -> int:
     files.append(write_atomic(out / "tuned.toml", _tuned_toml(setup, res.gains)))
     if rs is not None:
         files.append(write_json(out / "random_search.json", rs.history))
-    files += _plots(out, setup, problem, res, evs, rs)
+    files += _plots(out, setup, problem, res, evs, rs, multiple)
     summary["wall_s"]["total"] = time.perf_counter() - t_start
     summary["files"] = sorted(p.name for p in files) + ["summary.json"]
     write_json(out / "summary.json", summary)

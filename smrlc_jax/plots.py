@@ -153,6 +153,7 @@ def per_period(
         if log:
             ax.set_yscale("log")
         ax.set_xlabel("period")
+        ax.xaxis.get_major_locator().set_params(integer=True)
         ax.set_ylabel(ylabel)
         ax.set_title(name, fontsize=10)
         ax.grid(alpha=0.3, which="both")
@@ -187,7 +188,7 @@ def optimiser_trace(
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
         ax.xaxis.get_major_locator().set_params(integer=True)
-        if len(series) > 1 or next(iter(series), "") != ylabel:
+        if len(series) > 1:  # one series is named by the axis label
             ax.legend(fontsize=8, loc="best")
         ax.set_xlabel(xlabel)
     if title:

@@ -49,6 +49,68 @@ def test_figure_functions_write_png(tmp_path):
     assert not list(tmp_path.rglob("*.tmp"))  # atomic writes leave no temporaries
 
 
+@pytest.fixture
+def drawn(monkeypatch):
+    """The Figure objects the plot functions save (rendered, so that limits and ticks are final)."""
+    figs = []
+
+    def keep(fig, path):
+        fig.canvas.draw()
+        figs.append(fig)
+        return path
+
+    monkeypatch.setattr(plots, "_save", keep)
+    return figs
+
+
+def test_shared_y_covers_every_panel_and_legends_sit_outside(tmp_path, drawn):
+    t = np.linspace(0, 2 * np.pi, 201)
+    small, large = 0.5 * np.sin(t), 4.0 * np.cos(t + np.pi / 2)  # the large one in the first panel
+    plots.time_series(t, [("(a)", {"a": large}), ("(b)", {"b": small})], tmp_path / "x.png",
+                      ylabel="e (mm)", sharey=True)  # fmt: skip
+    axes = drawn[0].axes
+    for ax in axes:
+        lo, hi = ax.get_ylim()
+        assert lo <= -4.0 + 1e-9 and hi >= 4.0 - 1e-9  # no panel clips the other's data
+        legend = ax.get_legend().get_window_extent()
+        assert legend.x0 >= ax.get_window_extent().x1  # right of the data, hiding none
+
+
+def test_tune_traces_label_both_axes_with_whole_steps(tmp_path, drawn):
+    steps = np.arange(3.0)
+    plots.optimiser_trace(steps, [("loss", "L (mm)", {"L": [3.0, 2.0, 1.0]})], tmp_path / "l.png")
+    plots.per_period([("x", {"a": np.arange(1, 4.0)})], tmp_path / "p.png", ylabel="m")
+    for fig in drawn:
+        ax = fig.axes[0]
+        assert ax.get_xlabel() and ax.get_ylabel()
+        ticks = [v for v in ax.get_xticks() if ax.get_xlim()[0] <= v <= ax.get_xlim()[1]]
+        assert ticks and all(float(v).is_integer() for v in ticks), ticks
+
+
+def test_path_figure_error_panel_and_magnification(tmp_path, drawn):
+    """The magnification is sized on the typical error, so one start-up excursion does not
+    shrink it to ×2; the error panel shows the error at true scale with the corners marked."""
+    n = 400
+    s = np.linspace(0, 4, n, endpoint=False)
+    side = np.floor(s).astype(int)
+    f = s - side
+    corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1], [-1, -1]], float) * 0.05
+    d = corners[side] + f[:, None] * (corners[side + 1] - corners[side])
+    err = np.full(n, 2e-4)
+    err[:5] = 5e-3  # a start-up excursion, 25× the rest
+    m = d + err[:, None] * np.array([0.0, 1.0])
+    k = cr._magnification(d, m)
+    assert k is not None and k >= 20  # the old largest-error rule gave ×2
+    marks = [0, 100, 200, 300]
+    plots.path_tracking(d, m, tmp_path / "p.png", axis_labels=("X (m)", "Z (m)"), magnify=k,
+                        t=0.01 * np.arange(n), marks=marks)  # fmt: skip
+    true, magnified, error = drawn[0].axes
+    assert f"×{k:g}" in magnified.get_title() and f"×{k:g}" in magnified.get_ylabel()
+    y = error.get_lines()[0].get_ydata()
+    np.testing.assert_allclose(y, 1e3 * err)  # mm, unmagnified
+    assert len([ln for ln in error.get_lines() if ln.get_linestyle() == ":"]) == 4
+
+
 def test_plots_need_no_display_and_no_pyplot(tmp_path):
     env = {
         k: v for k, v in os.environ.items() if k not in ("DISPLAY", "MPLBACKEND", "WAYLAND_DISPLAY")
