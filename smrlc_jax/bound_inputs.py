@@ -126,6 +126,8 @@ def parse_table(table, where: str = "[bound]") -> dict:
     src = table.get("source", "given")
     present = [k for k in CONSTANTS if k in out]
     if isinstance(src, str):
+        if src not in SOURCES:
+            raise ConfigError(f"{where}.source = {src!r}; allowed: {list(SOURCES)}")
         src = dict.fromkeys(present, src)
     if not isinstance(src, dict):
         raise ConfigError(f"{where}.source = {src!r}: give one of {list(SOURCES)} or a table")
