@@ -187,32 +187,18 @@ def _clear_partial(out: Path) -> None:
 
 
 class _Progress:
-    """tqdm when available, else one line per chunk on stderr."""
+    """The shared progress bar (``smrlc_jax.progress``) over chunks, with the sample rate."""
 
     def __init__(self, total: int, initial: int, quiet: bool):
-        self.total, self.n, self.quiet = total, initial, quiet
-        self.bar = None
-        if quiet:
-            return
-        try:
-            from tqdm import tqdm
-        except ImportError:
-            return
-        self.bar = tqdm(
-            total=total, initial=initial, unit="chunk", file=sys.stderr, dynamic_ncols=True
-        )
+        from smrlc_jax.progress import Progress
+
+        self.bar = Progress(total, "sweep", "chunk", quiet=quiet, initial=initial)
 
     def update(self, samples_per_s: float) -> None:
-        self.n += 1
-        if self.bar is not None:
-            self.bar.set_postfix_str(f"{samples_per_s:.3g} samples/s", refresh=False)
-            self.bar.update(1)
-        elif not self.quiet:
-            print(f"chunk {self.n}/{self.total}  {samples_per_s:.3g} samples/s", file=sys.stderr)
+        self.bar.update(1, f"{samples_per_s:.3g} samples/s")
 
     def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
+        self.bar.close()
 
 
 def run(args) -> int:
@@ -223,12 +209,15 @@ def run(args) -> int:
         raise ConfigError(f"--cpu-devices = {args.cpu_devices} must be ≥ 1")
     dist = _distributed_settings(args)  # checked before anything starts
     use_cpu_cores(args.cpu_devices)
+    from smrlc_jax import interrupt
     if dist is not None:
         from smrlc_jax import distributed
 
         distributed.initialize(dist)
         shared = distributed.agreed  # an error in one process stops every process
     else:
+    if dist is not None:  # Ctrl-C goes through JAX's preemption service (stop_on_interrupt)
+        interrupt.hand_over()
         shared = lambda fn: fn()
     import jax
 
@@ -272,7 +261,7 @@ def run(args) -> int:
         f"at dt = {exp.dt} s ({exp.dtype})"
     )
     t0 = time.perf_counter()
-    runner = sweep.make_runner(cfg)
+    runner = interrupt.call(sweep.make_runner, cfg)  # Ctrl-C: stops once it has compiled
     compile_s = time.perf_counter() - t0
     dev = runner.mesh.devices.flat[0]
     procs = f" in {jax.process_count()} processes" if dist is not None else ""
@@ -297,6 +286,9 @@ def run(args) -> int:
         [[leader and chunk_file(p, c).is_file() for c in range(n_chunks)] for p in range(n_points)]
     )
     if dist is not None:  # process 0's partial chunks, known to all
+    note = chunk_note(cfg.chunk, "--chunk" if args.chunk is not None else "[sweep].chunk", runner)
+    if leader and note:
+        print(f"smrlc sweep: note: {note}", file=sys.stderr)
         have = np.frombuffer(distributed.broadcast_bytes(have.tobytes() if leader else None), bool)
         have = have.reshape(n_points, n_chunks)
     resumed = int(have.sum())
@@ -338,6 +330,7 @@ def run(args) -> int:
             )
         else:
             finish = lambda: None
+        interrupt.check()  # the chunk is kept: a Ctrl-C stops here
         shared(finish)
     except (KeyboardInterrupt, _Preempted) as stop:
         progress.close()
@@ -380,6 +373,20 @@ def _collective_failed(args, err) -> None:
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)
+def chunk_note(requested: int | None, source: str, runner) -> str | None:
+    """Why the chunk that was asked for (``--chunk`` or ``[sweep].chunk``) is not the one run,
+    or None when it is (or none was asked for). runner: a ``montecarlo.Runner`` (its chunk,
+    group and n_devices)."""
+    if requested is None or requested == runner.chunk:
+        return None
+    return (
+        f"{source} = {requested} runs as a chunk of {runner.chunk} samples: each of the "
+        f"{runner.n_devices} device(s) computes whole groups of {runner.group} samples (fixed, "
+        "so that a sample's result does not depend on the chunk or the device count), and a "
+        "group costs as much with fewer real samples in it"
+    )
+
+
 
 
 class _Preempted(Exception):

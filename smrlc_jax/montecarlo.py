@@ -34,6 +34,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from smrlc_jax import interrupt
 from smrlc_jax.compile_options import ExperimentJit
 from smrlc_jax.disturbance import (
     Amplitudes,
@@ -319,7 +320,7 @@ def iter_chunks(
     for c, (a, b) in enumerate(chunk_bounds(n_samples, runner.chunk)):
         if skip is not None and skip(c):
             continue
-        yield c, runner(*args, key, np.arange(a, b))
+        yield c, interrupt.call(runner, *args, key, np.arange(a, b))  # Ctrl-C answered at once
 
 
 def concatenate(batches: list[Batch]) -> Batch:

@@ -143,13 +143,16 @@ def per_period(
 ) -> Path:
     """A per-period quantity (e.g. the max error) of several runs, one panel per experiment.
 
-    panels: [(panel title, {run label: (P,) values})]; periods are numbered from 1.
+    panels: [(panel title, {run label: (P,) values})]; periods are numbered from 1. A run
+    keeps its colour in every panel; one legend for all sits below the panels.
     """
     fig, axes = _figure(1, len(panels), size=(5.0, 3.6))
+    labels = list(dict.fromkeys(label for _, series in panels for label in series))
     for ax, (name, series) in zip(axes[0], panels, strict=True):
         for label, y in series.items():
             y = np.asarray(y, dtype=np.float64)
-            ax.plot(np.arange(1, y.shape[0] + 1), y, marker="o", ms=3, lw=1.0, label=label)
+            c = f"C{labels.index(label) % 10}"
+            ax.plot(np.arange(1, y.shape[0] + 1), y, marker="o", ms=3, lw=1.0, label=label, color=c)
         if log:
             ax.set_yscale("log")
         ax.set_xlabel("period")
@@ -157,7 +160,14 @@ def per_period(
         ax.set_ylabel(ylabel)
         ax.set_title(name, fontsize=10)
         ax.grid(alpha=0.3, which="both")
-        ax.legend(fontsize=8)
+    # one legend for all panels, below them: inside an axis it hides curves (e.g. PD's)
+    legend = {}
+    for ax in axes[0]:
+        for h, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            legend.setdefault(label, h)
+    if legend:
+        fig.legend(list(legend.values()), list(legend), loc="outside lower center",
+                   ncols=min(5, len(legend)), fontsize=8)  # fmt: skip
     if title:
         fig.suptitle(title, fontsize=10)
     return _save(fig, path)

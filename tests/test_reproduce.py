@@ -85,6 +85,8 @@ def test_tune_traces_label_both_axes_with_whole_steps(tmp_path, drawn):
         assert ax.get_xlabel() and ax.get_ylabel()
         ticks = [v for v in ax.get_xticks() if ax.get_xlim()[0] <= v <= ax.get_xlim()[1]]
         assert ticks and all(float(v).is_integer() for v in ticks), ticks
+    per_period = drawn[1]
+    assert per_period.legends and per_period.axes[0].get_legend() is None  # below, hiding none
 
 
 def test_path_figure_error_panel_and_magnification(tmp_path, drawn):
