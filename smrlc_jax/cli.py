@@ -64,6 +64,7 @@ def _parser() -> argparse.ArgumentParser:
         help="skip the figures written beside the JSON (per-period error; e, s, u of the first "
         "and last period)",
     )
+    p.add_argument("--quiet", action="store_true", help="no progress line")
     for name, (module, help_) in PLUGINS.items():
         mod = importlib.import_module(module)
         sp = sub.add_parser(name, help=help_)
@@ -234,9 +235,33 @@ def _write_figures(args, rec: dict, res, out: Path) -> None:
     print(f"wrote {', '.join(str(p) for p in paths)}")
 
 
+def _long(seconds: float | None) -> bool:
+    from smrlc_jax.limits import PROGRESS_AFTER_S
+
+    return seconds is None or seconds > PROGRESS_AFTER_S
+
+
+def _simulate_limits(args, exp, run) -> float | None:
+    """Refuse (exit 2) a run whose estimated memory exceeds the available memory; return its
+    expected seconds (``limits``), measured on one period when the estimate says it is long."""
+    import jax
+
+    from smrlc_jax import limits
+
+    platform = jax.default_backend()
+    est = limits.simulation(exp, platform=platform)
+    try:
+        limits.check_fits(est, what="this simulation", periods=exp.periods)
+    except limits.TooLarge as err:
+        raise UsageError(str(err)) from None
+    return limits.expected_seconds(exp, est, run)
+
+
 def cmd_simulate(args) -> int:
     import jax
 
+    from smrlc_jax import interrupt
+    from smrlc_jax.progress import Progress
     from smrlc_jax.results import check_writable, simulation_record, write_json
     from smrlc_jax.sim import simulate_jit
 
@@ -247,10 +272,14 @@ def cmd_simulate(args) -> int:
     check_writable(out, force=args.force)
     exp = _figure_plan(args, exp, out)
     key = jax.random.key(cfg.seed)
-    t0 = time.perf_counter()
-    res = jax.block_until_ready(
-        simulate_jit(exp, cfg.gains, cfg.plant_params, cfg.nominal_params, cfg.disturbance, key)
+    run = lambda e: jax.block_until_ready(
+        simulate_jit(e, cfg.gains, cfg.plant_params, cfg.nominal_params, cfg.disturbance, key)
     )
+    seconds = _simulate_limits(args, exp, run)  # before the run: memory refused, time estimated
+    t0 = time.perf_counter()
+    quiet = args.quiet or not _long(seconds)
+    with Progress(None, "simulate", quiet=quiet, estimate_s=seconds) as bar:
+        res = interrupt.call(run, exp, tick=bar.tick)
     wall = time.perf_counter() - t0
     rec = simulation_record(cfg, res, wall_s=wall)
     print(
@@ -343,10 +372,40 @@ def _command(name):
     return importlib.import_module(PLUGINS[name][0]).run
 
 
+GRACEFUL = {
+    "tune": "this optimiser step",
+    "sweep": "this chunk",
+    "simulate": None,
+    "reproduce": None,
+}
+"""Commands whose Ctrl-C sets a flag (``smrlc_jax.interrupt``): what each finishes before it stops
+(None: it stops at once, nothing being half-written). The others keep Python's handling."""
+
+
+def _run(command: str, args) -> int:
+    from smrlc_jax import interrupt
+
+    if command not in GRACEFUL:
+        interrupt.hand_over()  # Python's own Ctrl-C (KeyboardInterrupt) for the others
+        return _command(command)(args)
+    with interrupt.handling_sigint(command, GRACEFUL[command]):
+        interrupt.check()  # a Ctrl-C while the arguments were read
+        rc = _command(command)(args)
+        interrupt.check()  # a Ctrl-C after the last boundary: the command did not finish cleanly
+        return rc
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    from smrlc_jax import interrupt
+
+    with interrupt.handling_sigint(""):  # from the start: no Ctrl-C may land inside JAX
+        args = _parser().parse_args(argv)
+        return _main(args)
+
+
+def _main(args) -> int:
     try:
-        return _command(args.command)(args)
+        return _run(args.command, args)
     except (ConfigError, UsageError, OutputExistsError) as err:
         print(f"smrlc {args.command}: error: {err}", file=sys.stderr)
         return 2
@@ -361,8 +420,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"smrlc {args.command}: error: cannot write output: {err}", file=sys.stderr)
             return 2
         return _internal(args, err)
-    except KeyboardInterrupt:
-        print(f"smrlc {args.command}: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as err:
+        from smrlc_jax.interrupt import Interrupted
+
+        if not isinstance(err, Interrupted):  # an Interrupted has printed its line already
+            print(f"smrlc {args.command}: interrupted", file=sys.stderr)
         return 130
     except Exception as err:  # noqa: BLE001 - the last line of defence: log, short message
         return _internal(args, err)

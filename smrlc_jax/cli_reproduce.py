@@ -58,6 +58,7 @@ def add_arguments(p) -> None:
         help="also vary the assumed friction, masses, SMC model error and Δt (slower)",
     )
     p.add_argument("--jobs", type=int, help="simulations compiled in parallel (default: CPU count)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def read_plan() -> dict:
@@ -223,15 +224,47 @@ def _sim_result(met, diverged, i):
     return SimResult(Metrics(*(np.asarray(x[i]) for x in met)), bool(diverged[i]), None, None)
 
 
-def simulate_all(jobs: list[tuple], n_jobs: int | None = None) -> list:
-    """Run (config, variants) jobs, several compiling at once (XLA compiles outside the GIL)."""
+def simulate_all(jobs: list[tuple], n_jobs: int | None = None, *, quiet: bool = True) -> list:
+    """Run (config, variants) jobs, several compiling at once (XLA compiles outside the GIL),
+    with a progress bar over the jobs unless ``quiet``; Ctrl-C stops at once
+    (``interrupt.call``: nothing has been written yet)."""
+    from smrlc_jax import interrupt
     from smrlc_jax import trajectory as traj
+    from smrlc_jax.progress import Progress
 
     workers = max(1, min(len(jobs), n_jobs or os.cpu_count() or 1))
     refs = {(c.experiment.path, c.experiment.plant, c.experiment.dt) for c, _ in jobs}
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        list(pool.map(lambda key: traj.reference(*key), refs))  # each table once, in parallel
-        return list(pool.map(lambda job: _simulate_batch(*job), jobs))
+        tables = lambda: list(pool.map(lambda key: traj.reference(*key), refs))
+        interrupt.call(tables)  # each table once, in parallel
+        futures = [pool.submit(_simulate_batch, *job) for job in jobs]
+        out = []
+        with Progress(len(jobs), "reproduce", "run", quiet=quiet) as bar:
+            for f in futures:
+                out.append(interrupt.call(f.result, tick=bar.tick))
+                bar.update(1)
+        return out
+
+
+def check_memory(jobs: list[tuple], periods: int) -> None:
+    """Refuse (``UsageError``, exit 2) jobs whose full-rate traces cannot fit in the available
+    memory, before any compute (``limits``; every run keeps its trace for the claims)."""
+    from smrlc_jax import limits
+    from smrlc_jax.cli import UsageError
+
+    ests = [
+        limits.simulation(
+            dataclasses.replace(cfg.experiment, trace=True),
+            runs=len(sets),
+            host_record=False,
+            trace_copies=limits.REPRODUCE_TRACE_COPIES,
+        )
+        for cfg, sets in jobs
+    ]
+    try:
+        limits.check_fits(limits.combine(ests), what="reproduce", periods=periods)
+    except limits.TooLarge as err:
+        raise UsageError(str(err)) from None
 
 
 def _magnification(desired: np.ndarray, measured: np.ndarray) -> float | None:
@@ -475,8 +508,10 @@ def run(args) -> int:
                 jobs.append(
                     (cfg, param_sets if tag == "base" else [(cfg.plant_params, cfg.nominal_params)])
                 )
+    check_memory(jobs, P)
     results = {tag: {} for tag in groups}
-    for (tag, name, label), res in zip(keys, simulate_all(jobs, args.jobs), strict=True):
+    runs_out = simulate_all(jobs, args.jobs, quiet=args.quiet)
+    for (tag, name, label), res in zip(keys, runs_out, strict=True):
         results[tag][(name, label)] = res
     t_sim = time.perf_counter() - t0
 
