@@ -161,9 +161,15 @@ def test_config_bound_table_is_used_with_its_sources(capsys, tmp_path):
     refit = _json(capsys, "--config", str(path), "--refit", *FIT)
     assert refit["fitted"] == ["L0", "L1", "L2", "lambda_max_M"]
     bad = tmp_path / "bad_bound.toml"
-    bad.write_text(config.DEFAULT_CONFIG.read_text() + '\n[bound]\nL0 = 2.0\nsource = "guessed"\n')
-    assert main(["bound", "--config", str(bad)]) == 2
-    assert "[bound].source.L0 = 'guessed'" in capsys.readouterr().err
+    for source, message in (
+        ('"guessed"', "[bound].source = 'guessed'; allowed"),
+        ('{L0 = "guessed"}', "[bound].source.L0 = 'guessed'; allowed"),
+    ):
+        bad.write_text(
+            config.DEFAULT_CONFIG.read_text() + f"\n[bound]\nL0 = 2.0\nsource = {source}\n"
+        )
+        assert main(["bound", "--config", str(bad)]) == 2
+        assert message in capsys.readouterr().err
 
 
 BAD = [
