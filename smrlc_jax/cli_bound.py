@@ -213,6 +213,8 @@ def compute(args) -> dict:
         consts["lambda_max_M"] = bi.Constant(lam_given, "given", "option")
     table = {} if getattr(args, "refit", False) else cfg.resolved.get("bound", {})
     for k, c in bi.from_table(table, f"{cfg.name} [bound]").items():
+        if c.source == "fitted":  # when the table was written (smrlc tune: at its initial gains)
+            c = bi.Constant(c.value, c.source, f"{c.detail}, fitted when written; --refit: anew")
         consts.setdefault(k, c)
     sigma_from_table = sigma_s is None and "sigma_s" in table
     if sigma_from_table:
