@@ -1,7 +1,7 @@
 """``smrlc tune``: tune gains by gradient descent from a tuning config (``tuning/configs/``).
 
     smrlc tune --config tuning/configs/rtz_circle_sim.toml [--steps N] [--out DIR] [--force]
-               [--no-baseline] [--quiet]
+               [--no-baseline] [--quiet] [--resume]
 
 The tuning config's ``[tune]`` table and its sub-tables are described in ``tuning/README.md``;
 every key is validated here (``load_setup``) and a bad one exits with status 2 and a message
@@ -17,12 +17,21 @@ without ``--force``:
   as a multiple of a forward pass, the random-search comparison, provenance;
 - ``random_search.json``: the baseline's candidates (when run);
 - ``loss.png``, ``gains.png``, ``per_period.png`` (and ``random_search.png``).
+
+While it runs, ``partial/tune_state.npz`` keeps the optimiser's state, the history and the
+accepted gains after every step (atomically); after Ctrl-C (which stops after the current step)
+``--resume`` continues from it with the same history as an uninterrupted run (same tuning
+config, experiment, steps and sample devices; another is refused with the reason).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import io
+import json
 import math
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -32,6 +41,10 @@ import numpy as np
 from smrlc_jax.validate import ConfigError, check_keys, choice, number
 
 OUT_ROOT = "results/tune"
+PARTIAL = "partial"
+CHECKPOINT = "tune_state.npz"
+"""After every optimiser step: ``<out>/partial/tune_state.npz`` (``tune.pack_state`` plus this
+run's fingerprint), written atomically; ``--resume`` continues from it, a finished run removes it."""
 OUTPUTS = (
     "history.json",
     "tuned.toml",
@@ -79,6 +92,11 @@ def add_arguments(p) -> None:
     p.add_argument("--steps", type=int, help="optimiser budget: steps (overrides [tune].steps)")
     p.add_argument("--out", help=f"output folder (default {OUT_ROOT}/<name>)")
     p.add_argument("--force", action="store_true", help="replace results already in the folder")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help=f"continue an interrupted tune in --out from its last step (kept in {PARTIAL}/)",
+    )
     p.add_argument(
         "--no-baseline", action="store_true", help="skip the random-search baseline (faster)"
     )
@@ -532,38 +550,24 @@ def _evaluation(ev) -> dict:
 
 
 class _Progress:
-    """tqdm when available (and not quiet), else a line every tenth of the budget on stderr."""
+    """The shared progress bar (``smrlc_jax.progress``), fed one history entry per step."""
 
-    def __init__(self, total: int, desc: str, quiet: bool):
-        self.bar = None
-        self.total, self.desc, self.quiet, self.n = total, desc, quiet, 0
-        if quiet:
-            return
-        try:
-            from tqdm import tqdm
+    def __init__(self, total: int, desc: str, quiet: bool, initial: int = 0):
+        from smrlc_jax.progress import Progress
 
-            self.bar = tqdm(total=total, desc=desc, unit="step", file=sys.stderr, leave=True)
-        except ImportError:
-            self.bar = None
+        self.bar = Progress(total, desc, "step", quiet=quiet, initial=initial)
 
     def __call__(self, entry: dict) -> None:
-        self.n += 1
         loss = entry.get("loss")
-        text = "non-finite (backing off)" if loss is None else f"{loss:.4g}"
-        if self.bar is not None:
-            post = {"loss": text}
-            if "delta_train" in entry:
-                post["δ"] = f"{entry['delta_train']:.3g}"
-            if "best" in entry and entry["best"] is not None:
-                post["best"] = f"{entry['best']:.4g}"
-            self.bar.set_postfix(post, refresh=False)
-            self.bar.update(1)
-        elif not self.quiet and (self.n == 1 or self.n % max(1, self.total // 10) == 0):
-            print(f"{self.desc}: {self.n}/{self.total} loss {text}", file=sys.stderr)
+        post = {"loss": "non-finite (backing off)" if loss is None else f"{loss:.4g}"}
+        if "delta_train" in entry:
+            post["δ"] = f"{entry['delta_train']:.3g}"
+        if "best" in entry and entry["best"] is not None:
+            post["best"] = f"{entry['best']:.4g}"
+        self.bar.update(1, post)
 
     def close(self):
-        if self.bar is not None:
-            self.bar.close()
+        self.bar.close()
 
 
 def _cost_multiple(problem, theta, delta, repeats: int = 3) -> tuple[float, float, float]:
@@ -693,13 +697,115 @@ def _search_plot(out: Path, setup: Setup, res, rs, multiple, law: str, sur_on: b
     )  # fmt: skip
 
 
+def _fingerprint(setup: Setup) -> str:
+    """A hash of what decides the optimiser's path: the tuning config, the experiment's resolved
+    config and the step budget (not the output folder or --quiet)."""
+    what = {"tune": setup.raw, "experiment": setup.cfg.resolved, "steps": setup.steps}
+    text = json.dumps(what, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _resume_command(args, out: Path) -> str:
+    parts = ["smrlc", "tune", "--config", str(args.config), "--out", str(out)]
+    for flag in ("steps", "cpu_devices"):
+        v = getattr(args, flag, None)
+        if v is not None:
+            parts += [f"--{flag.replace('_', '-')}", str(v)]
+    if args.no_baseline:
+        parts.append("--no-baseline")
+    return shlex.join(parts + ["--resume"])
+
+
+def _load_checkpoint(args, out: Path, setup: Setup) -> dict | None:
+    """The saved loop state when resuming (checked against this run's configs and budget), else
+    None; refuses to start over an interrupted tune without --resume or --force."""
+    from smrlc_jax import tune
+    from smrlc_jax.results import OutputExistsError
+
+    path = out / PARTIAL / CHECKPOINT
+    if not args.resume:
+        if path.is_file() and not args.force:
+            raise OutputExistsError(
+                f"{str(out)!r} holds an interrupted tune; continue it with --resume, "
+                "or pass --force to start again"
+            )
+        path.unlink(missing_ok=True)
+        return None
+    if not path.is_file():
+        raise ConfigError(
+            f"--resume: nothing to resume in {str(out)!r} (no {PARTIAL}/{CHECKPOINT})"
+        )
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = tune.state_meta(arrays)
+    saved = meta.get("run", {})
+    if saved.get("fingerprint") != _fingerprint(setup):
+        raise ConfigError(
+            f"--resume: the state in {str(out)!r} comes from another tuning config, experiment "
+            f"config or step budget (it was saved by a tune of {saved.get('config')!r} with "
+            f"{saved.get('steps')} steps); give the same ones, or a new --out (or --force)"
+        )
+    return arrays
+
+
+def _check_devices(out: Path, arrays: dict, n_devices: int) -> None:
+    from smrlc_jax import tune
+
+    saved = tune.state_meta(arrays).get("run", {})
+    if saved.get("devices") != n_devices:
+        raise ConfigError(
+            f"--resume: the state in {str(out)!r} was computed with the training samples over "
+            f"{saved.get('devices')} device(s), this run has {n_devices} (the loss differs in "
+            "the last bits); give the same --cpu-devices, or --force to start again"
+        )
+
+
+def _save_checkpoint(path: Path, arrays: dict, run_info: dict) -> None:
+    """Write the loop state (``tune.pack_state``) with this run's fingerprint, atomically."""
+    from smrlc_jax import tune
+    from smrlc_jax.results import write_atomic
+
+    meta = tune.state_meta(arrays) | {"run": run_info}
+    arrays = arrays | {"meta": np.frombuffer(json.dumps(meta).encode(), np.uint8)}
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    write_atomic(path, buf.getvalue())
+
+
+def _drop_checkpoint(out: Path) -> None:
+    part = out / PARTIAL
+    (part / CHECKPOINT).unlink(missing_ok=True)
+    if part.is_dir() and not any(part.iterdir()):
+        part.rmdir()
+
+
 def run(args) -> int:
+    """``smrlc tune``; after Ctrl-C, says how many steps are kept and how to resume."""
+    from smrlc_jax import interrupt, tune
+
+    where = {}
+    try:
+        return _run(args, where)
+    except interrupt.Interrupted:
+        ck = where.get("checkpoint")
+        if ck is not None and ck.is_file():
+            with np.load(ck) as z:
+                kept = tune.state_meta(z)["next_step"]
+            print(
+                f"smrlc tune: {kept} of {where['steps']} steps kept in {ck.parent}/; "
+                f"resume with: {_resume_command(args, where['out'])}",
+                file=sys.stderr,
+            )
+        raise
+
+
+def _run(args, where: dict) -> int:
     from smrlc_jax.cli import UsageError, use_cpu_cores
 
     use_cpu_cores(getattr(args, "cpu_devices", None))  # before JAX's first computation
     import jax
 
-    from smrlc_jax import tune
+    from smrlc_jax import interrupt, tune
     from smrlc_jax.results import check_writable, provenance, write_atomic, write_json
 
     t_start = time.perf_counter()
@@ -710,11 +816,15 @@ def run(args) -> int:
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {str(out)!r} is a file; give a folder")
     for f in OUTPUTS:
-        check_writable(out / f, force=args.force)
+        check_writable(out / f, force=args.force or args.resume)
+    resume = _load_checkpoint(args, out, setup)
     try:
         problem, held = build(setup, devices=jax.local_devices())
     except ValueError as err:
         raise ConfigError(f"[tune]: {err}") from None
+    if resume is not None:
+        split = problem.sample_split()
+        _check_devices(out, resume, len(split[0].devices) if split else 1)
     exp = problem.experiment
     sur_on = problem.uses_surrogate
     split = problem.sample_split()
@@ -737,25 +847,48 @@ def run(args) -> int:
     if held is not None:
         evs["heldout"] = {"before": _evaluation(tune.evaluate(problem, gains0, held))}
 
-    bar = _Progress(setup.steps, "tune", args.quiet)
+    interrupt.check()
+    ck_path = out / PARTIAL / CHECKPOINT
+    where.update(checkpoint=ck_path, out=out, steps=setup.steps)
+    run_info = {
+        "fingerprint": _fingerprint(setup),
+        "config": str(args.config),
+        "steps": setup.steps,
+        "devices": len(share_devices),
+    }
+
+    def checkpoint(arrays):
+        _save_checkpoint(ck_path, arrays, run_info)
+        interrupt.check()  # the step is kept: a Ctrl-C stops here
+
+    done = tune.state_meta(resume)["next_step"] if resume is not None else 0
+    if resume is not None:
+        print(f"resuming: {done} of {setup.steps} steps done")
+    bar = _Progress(setup.steps, "tune", args.quiet, initial=done)
     try:
-        res = tune.tune(problem, setup.optimizer, steps=setup.steps, callback=bar)
+        res = tune.tune(
+            problem, setup.optimizer, steps=setup.steps, callback=bar, checkpoint=checkpoint,
+            resume=resume,
+        )  # fmt: skip
     except FloatingPointError as err:
         raise UsageError(f"{err}: change the initial gains or the loss") from None
     finally:
         bar.close()
     t_tune = res.wall_s
 
+    interrupt.check()
     evs["train"]["after"] = _evaluation(tune.evaluate(problem, res.gains))
     if held is not None:
         evs["heldout"]["after"] = _evaluation(tune.evaluate(problem, res.gains, held))
 
+    interrupt.check()
     delta_end = problem.surrogate.delta_end if sur_on else None
     t_grad, t_fwd, multiple = _cost_multiple(problem, res.theta, delta_end)
     step_times = [h["wall_s"] for h in res.history[1:]]
 
     rs = None
     baseline = None
+    interrupt.check()
     if setup.baseline and not args.no_baseline:
         n_rs = res.steps if setup.budget == "evaluations" else max(1, round(res.steps * multiple))
         bar = _Progress(n_rs, "random search", args.quiet)
@@ -765,7 +898,7 @@ def run(args) -> int:
                 evaluations=n_rs,
                 radius=setup.radius,
                 seed=setup.baseline_seed,
-                callback=bar,
+                callback=lambda entry: (bar(entry), interrupt.check()),
             )
         finally:
             bar.close()
@@ -830,6 +963,7 @@ def run(args) -> int:
             "free here, so the bound after tuning uses that (stale) fit"
         )
 
+    interrupt.check()
     files = [write_json(out / "history.json", res.history)]
     files.append(write_atomic(out / "tuned.toml", _tuned_toml(setup, res.gains)))
     if rs is not None:
@@ -838,6 +972,7 @@ def run(args) -> int:
     summary["wall_s"]["total"] = time.perf_counter() - t_start
     summary["files"] = sorted(p.name for p in files) + ["summary.json"]
     write_json(out / "summary.json", summary)
+    _drop_checkpoint(out)
 
     from smrlc_jax import bound_inputs
 

@@ -38,6 +38,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import inspect
+import json
 import math
 import time
 from collections.abc import Callable
@@ -49,7 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from smrlc_jax import derivatives, sample_split, theorem
+from smrlc_jax import derivatives, interrupt, sample_split, theorem
 from smrlc_jax.compile_options import ExperimentJit
 from smrlc_jax.disturbance import (
     Disturbance,
@@ -989,6 +990,11 @@ def _training_loss(problem: Problem, exp: Experiment, gains: Gains) -> float:
     return float(_loss_of_observation(problem, gains, obs)[0])
 
 
+def _training_loss_call(problem: Problem, exp: Experiment, gains: Gains) -> float:
+    """``_training_loss`` through ``interrupt.call`` (Ctrl-C answered while it runs)."""
+    return interrupt.call(_training_loss, problem, exp, gains)
+
+
 class Evaluation(NamedTuple):
     """A loss evaluated with the user's law; host values. metrics: per-sample, per-period."""
 
@@ -1008,10 +1014,17 @@ def evaluate(problem: Problem, gains: Gains, batch: SampleBatch | None = None, *
     if loss.uses_simulation and loss.simulated.last_periods > exp.periods:
         raise ValueError(f"last_periods = {loss.simulated.last_periods} > {exp.periods} periods")
     stats = loss.uses_simulation and loss.simulated.torque_stats
-    obs = _observe_samples(problem, exp, gains, batch, stats, forward_group)
-    value, aux = _loss_of_observation(problem, gains, obs)
+    value, aux, obs = interrupt.call(
+        lambda: jax.block_until_ready(_evaluated(problem, exp, gains, batch, stats))
+    )
     metrics = Metrics(*(np.asarray(x) for x in obs.metrics))
     return Evaluation(float(value), _host(aux), metrics, np.asarray(obs.diverged))
+
+
+def _evaluated(problem: Problem, exp: Experiment, gains: Gains, batch, stats):
+    obs = _observe_samples(problem, exp, gains, batch, stats, forward_group)
+    value, aux = _loss_of_observation(problem, gains, obs)
+    return value, aux, obs
 
 
 def _host(aux: dict) -> dict:
@@ -1101,6 +1114,24 @@ class OptimizerSpec:
         return float(lr(step)) if callable(lr) else float(lr)
 
 
+class LoopState(NamedTuple):
+    """Everything ``optimize`` carries from one step to the next (host and JAX values)."""
+
+    next_step: int  # the step to run next
+    k: int  # iterations accepted so far
+    theta: dict  # the iterate to evaluate next
+    opt_state: Any  # the optax state
+    prev: tuple | None  # (θ, optax state, gradient) of the last accepted iterate
+    last_ok: dict  # the last accepted θ (θ0 before any)
+    scale: float  # the NaN guard's update scale
+    fails: int  # non-finite steps in a row
+    best: float  # the plateau test's best loss
+    since_best: int  # steps since it fell
+    best_sel: tuple  # (loss, θ) of the best selectable iterate, (inf, None) before any
+    history: list
+    status: str  # "completed" while the loop may go on
+
+
 class OptimizeResult(NamedTuple):
     theta: dict  # the best accepted iterate (see ``optimize``)
     history: list  # one dict per evaluation
@@ -1118,6 +1149,8 @@ def optimize(
     select_from: int = 0,
     callback: Callable[[dict], None] | None = None,
     record: Callable[[dict, int], dict] | None = None,
+    on_state: Callable[[LoopState], None] | None = None,
+    resume: LoopState | None = None,
 ) -> OptimizeResult:
     """The optax loop. value_and_grad(θ, k) -> (loss, aux, grad); ``steps`` evaluations.
 
@@ -1133,22 +1166,38 @@ def optimize(
     lowest loss among steps ≥ ``select_from`` (the losses before it, at other surrogate widths,
     are not comparable), else the last accepted one. ``record(θ, step)`` adds fields (the gains)
     to each accepted step's history entry; ``callback(entry)`` is called after each step.
+
+    on_state(LoopState) is called at the end of every step with everything the loop needs to
+    go on (``tune``'s checkpoint); ``resume``: such a state, to continue from it as if the loop
+    had never stopped (same θ0, spec and steps; the history is the one an uninterrupted run
+    writes, wall times apart).
     """
     if steps < 1:
         raise ValueError(f"steps = {steps}: give a budget of at least 1 step")
     spec.validate()
     opt = spec.build(steps)
-    state = opt.init(theta0)
-    theta = theta0
-    prev = None  # (θ, state, grad) of the last accepted iterate
-    last_ok = theta0
-    scale, fails = 1.0, 0
-    best, since_best = math.inf, 0
-    best_sel = (math.inf, None)
-    history, status = [], "completed"
+    if resume is None:
+        resume = LoopState(
+            next_step=0, k=0, theta=theta0, opt_state=opt.init(theta0), prev=None,
+            last_ok=theta0, scale=1.0, fails=0, best=math.inf, since_best=0,
+            best_sel=(math.inf, None), history=[], status="completed",
+        )  # fmt: skip
+    r = resume
+    theta, state, prev, last_ok = r.theta, r.opt_state, r.prev, r.last_ok
+    scale, fails, best, since_best, best_sel = r.scale, r.fails, r.best, r.since_best, r.best_sel
+    history, status, k = list(r.history), r.status, r.k
     t0 = time.perf_counter()
-    k = 0
-    for step in range(steps):
+
+    def save(next_step: int) -> None:
+        if on_state is not None:
+            on_state(
+                LoopState(
+                    next_step, k, theta, state, prev, last_ok, scale, fails, best, since_best,
+                    best_sel, history, status,
+                )
+            )  # fmt: skip
+
+    for step in range(r.next_step if r.status == "completed" else steps, steps):
         ts = time.perf_counter()
         loss, aux, grad = value_and_grad(theta, k)
         gnorm = float(optax.tree.norm(grad))
@@ -1179,11 +1228,13 @@ def optimize(
             fails += 1
             if fails > spec.max_backoffs:
                 status = "nan_guard"
+                save(step + 1)
                 break
             scale *= spec.backoff
             theta, state, g_prev = prev
             updates, state = opt.update(g_prev, state, theta)
             theta = _step(theta, updates, scale)
+            save(step + 1)
             continue
         fails = 0
         if k >= select_from and loss < best_sel[0]:
@@ -1200,7 +1251,9 @@ def optimize(
                 since_best += 1
                 if since_best >= spec.patience:
                     status = "plateau"
+                    save(step + 1)
                     break
+        save(step + 1)
     chosen = best_sel[1] if best_sel[1] is not None else last_ok
     return OptimizeResult(chosen, history, status, time.perf_counter() - t0)
 
@@ -1236,6 +1289,8 @@ def tune(
     steps: int,
     callback: Callable[[dict], None] | None = None,
     select_every: int | None = 5,
+    checkpoint: Callable[[dict], None] | None = None,
+    resume: dict | None = None,
 ) -> TuneResult:
     """Gradient descent on ``objective`` from the problem's gains, δ_t on the surrogate schedule.
 
@@ -1248,6 +1303,10 @@ def tune(
     user's-law loss does not depend on δ_t, so every step is comparable); each costs one
     forward pass, recorded as ``user_law_loss`` in its history entry (``select_every=None``:
     keep the surrogate's best). Evaluate the result with ``evaluate`` before quoting numbers.
+
+    checkpoint(arrays) is called after every step with the loop's state as named NumPy arrays
+    (``pack_state``; the caller writes them, e.g. as an npz); ``resume``: such arrays, to go on
+    from that step (same problem, spec and steps) with the history of an uninterrupted run.
     """
     t0 = time.perf_counter()
     sur = problem.surrogate
@@ -1257,7 +1316,8 @@ def tune(
 
     def vg(theta, k):
         delta = sur.delta(k, steps) if active else None
-        (loss, aux), grad = value_and_grad(problem, delta, has_aux=True)(theta)
+        fn = value_and_grad(problem, delta, has_aux=True)
+        (loss, aux), grad = interrupt.call(lambda: jax.block_until_ready(fn(theta)))
         if delta is not None:
             aux = {**aux, "delta_train": delta}
         return loss, aux, grad
@@ -1268,15 +1328,27 @@ def tune(
         thetas[step] = theta
         return gains_record(problem.param.to_gains(theta, problem.gains))
 
+    theta0 = problem.theta0()
+    opt_state0 = spec.build(steps).init(theta0)
+    loop = None
+    if resume is not None:
+        loop, got = unpack_state(resume, theta0, opt_state0)
+        thetas.update(got)
+    on_state = None
+    if checkpoint is not None:
+        on_state = lambda ls: checkpoint(pack_state(ls, thetas))
+
     res = optimize(
         vg,
-        problem.theta0(),
+        theta0,
         spec,
         steps=steps,
         plateau_start=n_anneal,
         select_from=select_from,
         callback=callback,
         record=record,
+        on_state=on_state,
+        resume=loop,
     )
     theta = res.theta
     chosen = next((k for k, v in thetas.items() if v is res.theta), 0)
@@ -1288,7 +1360,7 @@ def tune(
         by_step = {h["step"]: h for h in res.history}
         for k in sorted(candidates & set(thetas)):
             gains = problem.param.to_gains(thetas[k], problem.gains)
-            value = _training_loss(problem, exp, gains)
+            value = _training_loss_call(problem, exp, gains)
             by_step[k]["user_law_loss"] = value if math.isfinite(value) else None
             if math.isfinite(value) and value < best[0]:
                 best = (value, k)
@@ -1298,6 +1370,92 @@ def tune(
     gains = Gains(*(np.asarray(g, np.float64) for g in gains))
     wall = time.perf_counter() - t0
     return TuneResult(gains, theta, res.history, res.status, wall, len(res.history), chosen)
+
+
+# --- checkpoints -----------------------------------------------------------------------------
+
+
+def _leaves(prefix: str, tree) -> dict[str, np.ndarray]:
+    return {
+        f"{prefix}/{i:04d}": np.asarray(x) for i, x in enumerate(jax.tree_util.tree_leaves(tree))
+    }
+
+
+def _tree(prefix: str, arrays: dict, template):
+    leaves, treedef = jax.tree_util.tree_flatten(template)
+    got = [jnp.asarray(arrays[f"{prefix}/{i:04d}"]) for i in range(len(leaves))]
+    return jax.tree_util.tree_unflatten(treedef, got)
+
+
+def _finite_or_none(x: float):
+    return x if math.isfinite(x) else None
+
+
+def pack_state(ls: LoopState, thetas: dict) -> dict[str, np.ndarray]:
+    """``optimize``'s state and the accepted iterates (step -> θ) as named NumPy arrays: the
+    trees leaf by leaf ('theta/0000', 'opt_state/0003', 'thetas/12/0001', ...) and 'meta', the
+    counters and the history as UTF-8 JSON bytes (uint8). Exact: bits and floats round-trip."""
+    step_of = {id(v): k for k, v in thetas.items()}
+    meta = {
+        "next_step": ls.next_step,
+        "k": ls.k,
+        "scale": ls.scale,
+        "fails": ls.fails,
+        "best": _finite_or_none(ls.best),
+        "since_best": ls.since_best,
+        "best_sel_loss": _finite_or_none(ls.best_sel[0]),
+        "best_sel_step": None if ls.best_sel[1] is None else step_of[id(ls.best_sel[1])],
+        "last_ok_step": step_of.get(id(ls.last_ok)),
+        "has_prev": ls.prev is not None,
+        "accepted": sorted(thetas),
+        "status": ls.status,
+        "history": ls.history,
+    }
+    arrays = {"meta": np.frombuffer(json.dumps(meta).encode(), np.uint8)}
+    arrays |= _leaves("theta", ls.theta) | _leaves("opt_state", ls.opt_state)
+    if ls.prev is not None:
+        arrays |= _leaves("prev_state", ls.prev[1]) | _leaves("prev_grad", ls.prev[2])
+    for k, th in thetas.items():
+        arrays |= _leaves(f"thetas/{k}", th)
+    return arrays
+
+
+def state_meta(arrays) -> dict:
+    """The 'meta' entry of ``pack_state``'s arrays (counters, history)."""
+    return json.loads(np.asarray(arrays["meta"], np.uint8).tobytes().decode())
+
+
+def unpack_state(arrays, theta0: dict, opt_state0) -> tuple[LoopState, dict]:
+    """(LoopState, accepted iterates step -> θ) from ``pack_state``'s arrays; theta0 and
+    opt_state0 give the trees' structure (``problem.theta0()``, the optimiser's init)."""
+    meta = state_meta(arrays)
+    inf = lambda v: math.inf if v is None else v
+    thetas = {k: _tree(f"thetas/{k}", arrays, theta0) for k in meta["accepted"]}
+    last_ok = theta0 if meta["last_ok_step"] is None else thetas[meta["last_ok_step"]]
+    prev = None
+    if meta["has_prev"]:
+        prev = (
+            last_ok,
+            _tree("prev_state", arrays, opt_state0),
+            _tree("prev_grad", arrays, theta0),
+        )
+    sel = meta["best_sel_step"]
+    ls = LoopState(
+        next_step=meta["next_step"],
+        k=meta["k"],
+        theta=_tree("theta", arrays, theta0),
+        opt_state=_tree("opt_state", arrays, opt_state0),
+        prev=prev,
+        last_ok=last_ok,
+        scale=meta["scale"],
+        fails=meta["fails"],
+        best=inf(meta["best"]),
+        since_best=meta["since_best"],
+        best_sel=(inf(meta["best_sel_loss"]), None if sel is None else thetas[sel]),
+        history=meta["history"],
+        status=meta["status"],
+    )
+    return ls, thetas
 
 
 # --- the baseline ----------------------------------------------------------------------------
@@ -1342,7 +1500,7 @@ def random_search(
                 for k, v in theta0.items()
             }
         gains = problem.param.to_gains(theta, problem.gains)
-        loss = _training_loss(problem, exp, gains)
+        loss = _training_loss_call(problem, exp, gains)
         if math.isfinite(loss) and loss < best[0]:
             best = (loss, theta)
         entry = {
