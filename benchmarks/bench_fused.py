@@ -144,7 +144,6 @@ def selftest(block_size=32):
     batch = block_size + 8  # padding, two programs
     cases = [
         ("small_f32", 2, "float32", small, {}),
-        ("small_f32_exp_fast", 2, "float32", small, {"tanh": "exp", "fast_math": True}),
         ("small_f64", 2, "float64", small, {}),
         ("paper_f32", 1, "float32", {}, {}),
     ]
@@ -212,8 +211,6 @@ def main(argv=None):
     ap.add_argument("--periods", type=int, default=None, help="periods per rollout (default 2)")
     ap.add_argument("--block-size", default="128", help="comma-separated block sizes (powers of 2)")
     ap.add_argument("--num-warps", type=int, default=None, help="Triton warps (default BS/32)")
-    ap.add_argument("--tanh", default="native", help="comma-separated: native, exp, approx")
-    ap.add_argument("--fast-math", action="store_true", help="reciprocals for constant divisors")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--skip-xla", action="store_true", help="time the fused kernel only")
     ap.add_argument("--selftest", action="store_true", help="only the small comparisons")
@@ -264,7 +261,7 @@ def main(argv=None):
     default_batches = [8] if interpret else [65536, 262144]
     batches = [int(b) for b in args.batches.split(",")] if args.batches else default_batches
     block_sizes = [int(b) for b in args.block_size.split(",")]
-    tanhs = args.tanh.split(",")
+    tanhs = ["native"]  # the kernel evaluates the shared step (smrlc_jax.step): jnp.tanh
     loop = "auto" if backend == "cpu" else "unrolled"
     cfg, exp = _setup(periods, loop=loop)
     steps_per_rollout = periods * exp.steps_per_period
@@ -272,7 +269,6 @@ def main(argv=None):
         periods=periods,
         steps_per_rollout=steps_per_rollout,
         xla_loop=exp.loop,
-        fast_math=args.fast_math,
         num_warps=args.num_warps,
     )
     all_ok = True
@@ -301,8 +297,6 @@ def main(argv=None):
                     exp,
                     block_size=bs,
                     num_warps=args.num_warps,
-                    tanh=th,
-                    fast_math=args.fast_math,
                 )
                 try:
                     t, res = _time(fn, params, steps, args.repeats)

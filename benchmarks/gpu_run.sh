@@ -12,6 +12,8 @@
 #   grad   the tuning loss's value-and-gradient against its forward (GRAD_BATCH: a batch or a comma
 #          list, default 4096; GRAD_VARIANTS: default forward mode then reverse mode;
 #          GRAD_LOOP=auto|rolled|unrolled; GRAD_PERIODS, default 10)
+#   mc     `smrlc sweep` of data/sweeps/rtz_circle_mc.toml (every disturbance of the file) at
+#          MC_SAMPLES (default 262144) with --backend fused, then xla, in one process each
 #   tests  tests/test_sim.py and tests/test_fused.py on the GPU (TESTS=... to choose)
 # Example: STEPS="fused mjx" WHEELS=results/whl312 bash benchmarks/gpu_run.sh
 set -u
@@ -42,8 +44,19 @@ if has fused; then
   stamp fused-bench
   timeout "${FUSED_TIMEOUT:-360}" python -m benchmarks.bench_fused --json --periods 2 \
     --batches "${FUSED_BATCHES:-65536,262144}" --block-size "${FUSED_BS:-128,256}" \
-    --tanh "${FUSED_TANH:-native,exp}" > "$OUT/bench_fused.json" 2> "$OUT/bench_fused.log"
+    > "$OUT/bench_fused.json" 2> "$OUT/bench_fused.log"
   echo "rc=$?"; tail -n 15 "$OUT/bench_fused.log"; head -c 3000 "$OUT/bench_fused.json"; echo
+fi
+if has mc; then
+  for be in ${MC_BACKENDS:-fused xla}; do
+    stamp "mc-sweep-$be"
+    timeout "${MC_TIMEOUT:-300}" python -m smrlc_jax sweep --config data/sweeps/rtz_circle_mc.toml \
+      --samples "${MC_SAMPLES:-262144}" --backend "$be" --out "/tmp/mc_$be" --force --no-plots \
+      --quiet > "$OUT/mc_$be.log" 2>&1
+    echo "rc=$?"; tail -n 4 "$OUT/mc_$be.log"
+    python -c "import json,sys; s=json.load(open('/tmp/mc_$be/summary.json')); json.dump(s['provenance'], sys.stdout, indent=1)" > "$OUT/mc_$be.json" 2>&1
+    head -c 1500 "$OUT/mc_$be.json"; echo
+  done
 fi
 if has f64; then
   stamp fused-float64-check

@@ -54,6 +54,13 @@ def add_arguments(p) -> None:
     p.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out")
     p.add_argument("--force", action="store_true", help="replace existing results in --out")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
+    p.add_argument(
+        "--backend",
+        choices=("auto", "xla", "fused"),
+        default="auto",
+        help="closed-loop backend: fused Pallas kernel, XLA scan, or auto (fused on a GPU when "
+        "the experiment allows it; recorded in summary.json)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument(
         "--cpu-devices",
@@ -202,22 +209,22 @@ class _Progress:
 
 
 def run(args) -> int:
+    from smrlc_jax import interrupt
     from smrlc_jax.cli import use_cpu_cores
     from smrlc_jax.config import ConfigError
 
     if args.cpu_devices is not None and args.cpu_devices < 1:
         raise ConfigError(f"--cpu-devices = {args.cpu_devices} must be ≥ 1")
     dist = _distributed_settings(args)  # checked before anything starts
+    if dist is not None:  # Ctrl-C goes through JAX's preemption service (stop_on_interrupt)
+        interrupt.hand_over()
     use_cpu_cores(args.cpu_devices)
-    from smrlc_jax import interrupt
     if dist is not None:
         from smrlc_jax import distributed
 
         distributed.initialize(dist)
         shared = distributed.agreed  # an error in one process stops every process
     else:
-    if dist is not None:  # Ctrl-C goes through JAX's preemption service (stop_on_interrupt)
-        interrupt.hand_over()
         shared = lambda fn: fn()
     import jax
 
@@ -261,7 +268,16 @@ def run(args) -> int:
         f"at dt = {exp.dt} s ({exp.dtype})"
     )
     t0 = time.perf_counter()
-    runner = interrupt.call(sweep.make_runner, cfg)  # Ctrl-C: stops once it has compiled
+    try:
+        runner = interrupt.call(
+            sweep.make_runner, cfg, backend=args.backend
+        )  # Ctrl-C: once compiled
+    except ValueError as err:
+        if "backend" not in str(err):
+            raise
+        from smrlc_jax.cli import UsageError
+
+        raise UsageError(str(err)) from None
     compile_s = time.perf_counter() - t0
     dev = runner.mesh.devices.flat[0]
     procs = f" in {jax.process_count()} processes" if dist is not None else ""
@@ -270,6 +286,9 @@ def run(args) -> int:
         f"chunk {runner.chunk} samples"
         + (f" (XLA: {_size(runner.bytes_per_chunk)} per chunk)" if runner.bytes_per_chunk else "")
     )
+    note = chunk_note(cfg.chunk, "--chunk" if args.chunk is not None else "[sweep].chunk", runner)
+    if leader and note:
+        print(f"smrlc sweep: note: {note}", file=sys.stderr)
     if state is not None and state.get("chunk") != runner.chunk:
         raise ConfigError(
             f"--resume: the partial results used chunks of {state.get('chunk')} samples, this run "
@@ -286,9 +305,6 @@ def run(args) -> int:
         [[leader and chunk_file(p, c).is_file() for c in range(n_chunks)] for p in range(n_points)]
     )
     if dist is not None:  # process 0's partial chunks, known to all
-    note = chunk_note(cfg.chunk, "--chunk" if args.chunk is not None else "[sweep].chunk", runner)
-    if leader and note:
-        print(f"smrlc sweep: note: {note}", file=sys.stderr)
         have = np.frombuffer(distributed.broadcast_bytes(have.tobytes() if leader else None), bool)
         have = have.reshape(n_points, n_chunks)
     resumed = int(have.sum())
@@ -314,6 +330,7 @@ def run(args) -> int:
         progress.update(timing["samples"] / max(timing["run_s"], 1e-9))
         if dist is not None and distributed.preempted():
             raise _Preempted
+        interrupt.check()  # the chunk is kept: a Ctrl-C stops here
 
     restore = distributed.stop_on_interrupt() if dist is not None else (lambda: None)
     try:
@@ -330,7 +347,6 @@ def run(args) -> int:
             )
         else:
             finish = lambda: None
-        interrupt.check()  # the chunk is kept: a Ctrl-C stops here
         shared(finish)
     except (KeyboardInterrupt, _Preempted) as stop:
         progress.close()
@@ -357,6 +373,20 @@ def run(args) -> int:
     return 0
 
 
+def chunk_note(requested: int | None, source: str, runner) -> str | None:
+    """Why the chunk that was asked for (``--chunk`` or ``[sweep].chunk``) is not the one run,
+    or None when it is (or none was asked for). runner: a ``montecarlo.Runner`` (its chunk,
+    group and n_devices)."""
+    if requested is None or requested == runner.chunk:
+        return None
+    return (
+        f"{source} = {requested} runs as a chunk of {runner.chunk} samples: each of the "
+        f"{runner.n_devices} device(s) computes whole groups of {runner.group} samples (fixed, "
+        "so that a sample's result does not depend on the chunk or the device count), and a "
+        "group costs as much with fewer real samples in it"
+    )
+
+
 def _collective_failed(args, err) -> None:
     """A collective failed (another process died): report it as ``smrlc`` reports an internal
     error and exit 1 at once, instead of waiting at JAX's exit barrier for a process that is
@@ -373,20 +403,6 @@ def _collective_failed(args, err) -> None:
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)
-def chunk_note(requested: int | None, source: str, runner) -> str | None:
-    """Why the chunk that was asked for (``--chunk`` or ``[sweep].chunk``) is not the one run,
-    or None when it is (or none was asked for). runner: a ``montecarlo.Runner`` (its chunk,
-    group and n_devices)."""
-    if requested is None or requested == runner.chunk:
-        return None
-    return (
-        f"{source} = {requested} runs as a chunk of {runner.chunk} samples: each of the "
-        f"{runner.n_devices} device(s) computes whole groups of {runner.group} samples (fixed, "
-        "so that a sample's result does not depend on the chunk or the device count), and a "
-        "group costs as much with fewer real samples in it"
-    )
-
-
 
 
 class _Preempted(Exception):
@@ -433,6 +449,9 @@ def _finish(
         "devices": runner.n_devices,
         "group": runner.group,
         "processes": 1 if dist_info is None else dist_info["processes"],
+        "backend": runner.choice.backend,
+        "backend_requested": runner.choice.requested,
+        "backend_reason": runner.choice.reason,
     }
     if dist_info is not None:
         summary["provenance"]["distributed"] = dist_info

@@ -74,7 +74,7 @@ def unsupported(exp: Experiment, disturbance: Disturbance | None = None) -> list
     if exp.trace:
         problems.append("trace = True: the fused kernel returns per-period metrics only")
     if disturbance is not None and disturbance.step_times is not None:
-        J_ = int(np.shape(disturbance.step_times)[-1])
+        J_ = int(disturbance.step_times.shape[-1])
         if J_ > MAX_STEPS:
             problems.append(
                 f"{J_} torque steps per run (held torque noise?): the fused kernel checks at most "

@@ -35,6 +35,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from smrlc_jax import interrupt
+from smrlc_jax.backend import choose
 from smrlc_jax.compile_options import ExperimentJit
 from smrlc_jax.disturbance import (
     Amplitudes,
@@ -121,7 +122,36 @@ def _program(exp, mesh, group, spec, gains, amplitudes, plant_params, nominal_pa
     )(spec, gains, amplitudes, plant_params, nominal_params, key, indices)
 
 
+def _program_fused(exp, mesh, group, spec, gains, amplitudes, plant_params, nominal_params, key,
+                   indices):  # fmt: skip
+    """The chunk program on the fused kernel: each device draws its share of samples (vmap of
+    the same ``sample_one``), then runs them in one kernel call."""
+    from smrlc_jax.fused import simulate_fused
+
+    def local(spec, gains, amplitudes, plant_params, nominal_params, key, indices):
+        dtype = jnp.dtype(exp.dtype)
+
+        def draw(i):
+            k = sample_key(key, jnp.maximum(i, 0))  # padding (−1) runs sample 0, dropped
+            p, nm, d = sample_one(spec, k, plant_params, nominal_params, amplitudes, dtype)
+            return p, nm, d, simulation_key(k)
+
+        p, nm, d, keys = jax.vmap(draw)(indices)
+        res = simulate_fused(exp, gains, p, nm, d, keys)
+        return res.metrics, res.diverged
+
+    rep = P()
+    return jax.shard_map(
+        local,
+        mesh=mesh,
+        in_specs=(rep, rep, rep, rep, rep, rep, P(AXIS)),
+        out_specs=P(AXIS),
+        check_vma=False,
+    )(spec, gains, amplitudes, plant_params, nominal_params, key, indices)
+
+
 _program_jit = ExperimentJit(_program, static_argnums=(0, 1, 2))
+_program_fused_jit = ExperimentJit(_program_fused, static_argnums=(0, 1, 2))
 _COMPILED: dict = {}
 
 
@@ -170,6 +200,7 @@ class Runner:
         chunk: int,
         devices=None,
         group: int | None = None,
+        backend: str = "auto",
     ):
         self.exp = run_experiment(exp, spec)
         self.spec = _as_arrays(spec, self.exp.dtype)
@@ -181,10 +212,19 @@ class Runner:
         self._sharding = NamedSharding(self.mesh, P(AXIS))
         idx = jax.ShapeDtypeStruct((self.chunk,), jnp.int32, sharding=self._sharding)
         args = (self.spec, *example_args)
-        cache_key = (self.exp, self.mesh, self.group, self.chunk, _signature(args))
+        _, amps, p0, n0, key0 = example_args
+        dist_shape = jax.eval_shape(  # the disturbance's shapes, for what the backends support
+            lambda k: sample_one(self.spec, sample_key(k, 0), p0, n0, amps, jnp.dtype(exp.dtype))[
+                2
+            ],
+            key0,
+        )
+        self.choice = choose(self.exp, dist_shape, self.chunk, backend=backend)
+        program = _program_fused_jit if self.choice.backend == "fused" else _program_jit
+        cache_key = (self.exp, self.mesh, self.group, self.chunk, _signature(args), program)
         t0 = time.perf_counter()
         if cache_key not in _COMPILED:
-            lowered = _program_jit.lower(self.exp, self.mesh, self.group, *args, idx)
+            lowered = program.lower(self.exp, self.mesh, self.group, *args, idx)
             _COMPILED[cache_key] = lowered.compile()
         self.compile_s = time.perf_counter() - t0
         self._compiled = _COMPILED[cache_key]
@@ -255,6 +295,7 @@ def make_runner(
     seed: int = 0,
     devices=None,
     group: int | None = None,
+    backend: str = "auto",
 ) -> Runner:
     """Compile the chunk program. chunk: samples per chunk, or None to derive it from
     ``default_chunk`` and the free device memory (XLA's own estimate of the compiled program's
@@ -269,7 +310,7 @@ def make_runner(
     args = _as_arrays(args, exp.dtype)
     given = chunk is not None
     chunk_ = chunk or default_chunk(n_samples, devices)
-    runner = Runner(exp, spec, args, chunk=chunk_, devices=devices, group=group)
+    runner = Runner(exp, spec, args, chunk=chunk_, devices=devices, group=group, backend=backend)
     if given or runner.bytes_per_chunk is None:
         return runner
     mine = [d for d in runner.mesh.devices.flat if d.process_index == jax.process_index()]
@@ -283,7 +324,9 @@ def make_runner(
     if budget is not None and runner.bytes_per_chunk > budget:
         unit = runner.group * runner.n_devices
         fit = int(runner.chunk * budget / runner.bytes_per_chunk) // unit * unit
-        runner = Runner(exp, spec, args, chunk=max(unit, fit), devices=devices, group=group)
+        runner = Runner(
+            exp, spec, args, chunk=max(unit, fit), devices=devices, group=group, backend=backend
+        )
     return runner
 
 
@@ -347,6 +390,7 @@ def run_batch(
     devices=None,
     group: int | None = None,
     on_chunk: Callable[[int, int, Batch], None] | None = None,
+    backend: str = "auto",
 ) -> Batch:
     """Monte-Carlo batch: samples 0..n_samples−1 of ``spec`` around the given parameters.
 
@@ -359,6 +403,7 @@ def run_batch(
     runner = make_runner(
         exp, spec, gains, plant_params, nominal_params,
         n_samples=n_samples, chunk=chunk, seed=seed, devices=devices, group=group,
+        backend=backend,
     )  # fmt: skip
     n_chunks = len(chunk_bounds(n_samples, runner.chunk))
     out = []

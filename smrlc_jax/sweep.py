@@ -295,13 +295,13 @@ def load(path: str | Path, **overrides) -> SweepConfig:
 # --- running ---------------------------------------------------------------------------------
 
 
-def make_runner(cfg: SweepConfig, *, devices=None) -> montecarlo.Runner:
+def make_runner(cfg: SweepConfig, *, devices=None, backend: str = "auto") -> montecarlo.Runner:
     """Compile the sweep's chunk program (one for every grid point: gains and amplitudes are
-    traced)."""
+    traced). backend: 'auto' | 'xla' | 'fused' (``smrlc_jax.backend``)."""
     b = cfg.base
     return montecarlo.make_runner(
         b.experiment, cfg.spec, b.gains, b.plant_params, b.nominal_params,
-        n_samples=cfg.samples, chunk=cfg.chunk, seed=cfg.seed, devices=devices,
+        n_samples=cfg.samples, chunk=cfg.chunk, seed=cfg.seed, devices=devices, backend=backend,
     )  # fmt: skip
 
 

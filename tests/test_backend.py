@@ -1,0 +1,70 @@
+"""One entry point, two backends (``smrlc_jax.backend``): the choice, its errors, and that a
+Monte-Carlo sweep gives the same samples on either backend, for any chunking and device count."""
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+from smrlc_jax import backend, montecarlo
+from smrlc_jax.disturbance import spec_from_dict
+from smrlc_jax.plants import PLANTS
+from tests.conftest import small_config
+
+TINY = dict(experiment={"periods": 1}, trajectory={"T": 1.0, "v_max": 0.9})
+MC = {
+    "plant": {"b": {"dist": "lognormal", "median": 1.0, "sigma": 0.3}},
+    "payload": {"dist": "uniform", "low": 0.0, "high": 1.0},
+    "q0_offset": {"dist": "normal", "mean": 0.0, "std": [1e-3, 1e-3, 1e-3]},
+    "stribeck": {"ratio": {"dist": "uniform", "low": 0.0, "high": 0.5}, "speed": 0.02},
+    "periodic": {"harmonics": 2, "amplitude": {"dist": "uniform", "low": 0.0, "high": 1.0}},
+    "torque_noise": {"std": [0.1, 1.0, 1.0]},
+    "steps": {"count": 1, "torque": {"dist": "normal", "mean": 0.0, "std": 1.0}},
+    "meas_noise": [1e-5, 1e-6, 1e-6],
+}
+"""Every sampled model but the quantised encoder (which turns last-bit differences between
+the two compilers into whole counts; tests/test_fused.py judges it in counts)."""
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return small_config(**TINY)
+
+
+def test_choice_and_its_errors(tiny):
+    exp = tiny.experiment
+    assert backend.choose(exp, backend="xla").backend == "xla"
+    assert backend.choose(exp, backend="fused").backend == "fused"
+    auto = backend.choose(exp, batch=10**6, backend="auto")
+    if backend.on_gpu():
+        assert auto.backend == "fused"
+    else:
+        assert auto.backend == "xla" and "no GPU" in auto.reason
+    lagr = dataclasses.replace(exp, plant=PLANTS["rtz_lagrangian"])
+    with pytest.raises(ValueError, match=r"backend = 'fused'.*rtz_lagrangian.*Use backend = 'xla'"):
+        backend.choose(lagr, backend="fused")
+    fell = backend.choose(lagr, backend="auto")
+    assert fell.backend == "xla" and fell.reason.startswith("fell back")
+    with pytest.raises(ValueError, match="allowed"):
+        backend.choose(exp, backend="gpu")
+
+
+def test_sweep_samples_agree_across_backends_chunks_and_devices(tiny):
+    """Samples 0..7 of a spec with every model on: the fused backend equals XLA (float32, to the
+    float32 spread of the sgn law), and on the fused backend chunks of 8 and 4 give the same bits."""
+    exp = tiny.experiment
+    spec = spec_from_dict(MC, plant=exp.plant, horizon=exp.periods * exp.T)
+    args = (exp, tiny.gains, tiny.plant_params, tiny.nominal_params, spec)
+    runs = {}
+    for be, chunk in (("xla", 8), ("fused", 8), ("fused", 4)):
+        runs[be, chunk] = montecarlo.run_batch(
+            *args, n_samples=8, chunk=chunk, backend=be, group=4, devices=jax.devices()[:1]
+        )
+    a, b = runs["fused", 8].metrics, runs["fused", 4].metrics
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+    ref = runs["xla", 8].metrics
+    np.testing.assert_allclose(a.rms_error, ref.rms_error, rtol=2e-2)
+    np.testing.assert_allclose(a.max_abs_error, ref.max_abs_error, rtol=2e-2)
+    assert not runs["fused", 8].diverged.any()
