@@ -240,6 +240,7 @@ def run(args) -> int:
         return cfg
 
     cfg = shared(load)
+    shared(lambda: _check_memory(cfg))  # before any compute
     if dist is not None:
         from smrlc_jax import __version__
 
@@ -371,6 +372,16 @@ def run(args) -> int:
             f"process 0 wrote the results ({out} on {dist_info['hosts'][0]})"
         )
     return 0
+
+
+def _check_memory(cfg) -> None:
+    from smrlc_jax import limits
+    from smrlc_jax.cli import UsageError
+
+    try:
+        limits.check_sweep(cfg.base.experiment, cfg.samples, len(cfg.points()))
+    except limits.TooLarge as err:
+        raise UsageError(str(err)) from None
 
 
 def chunk_note(requested: int | None, source: str, runner) -> str | None:

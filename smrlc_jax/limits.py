@@ -206,3 +206,35 @@ def combine(estimates: list[Estimate]) -> Estimate:
     secs = [e.seconds for e in estimates]
     seconds = None if any(x is None for x in secs) else sum(secs)
     return Estimate(BASE_BYTES + grown, per, seconds, sum(e.steps for e in estimates), parts)
+
+
+SWEEP_COPIES = 4
+"""Copies of the per-sample metrics that ``smrlc sweep`` holds at its peak: the chunks' batches,
+their concatenation per grid point, the stacked arrays of samples.npz and its compressed buffer
+(counted from cli_sweep, not measured); plus one float64 copy for the statistics."""
+
+
+def sweep(exp, samples: int, points: int) -> tuple[float, float]:
+    """(peak host bytes, bytes per sample over every grid point) of a sweep's results: every
+    sample keeps P × (4n + 1) metrics (``sim.Metrics``), its flag and index, ``SWEEP_COPIES``
+    times, plus a float64 copy; the chunk's device memory is sized by XLA apart."""
+    n = exp.plant.n_dof
+    values = exp.periods * (4 * n + 1)
+    per_sample = points * (values * (SWEEP_COPIES * _itemsize(exp.dtype) + 8) + 9 * SWEEP_COPIES)
+    return BASE_BYTES + per_sample * samples, per_sample
+
+
+def check_sweep(exp, samples: int, points: int) -> None:
+    """Raise ``TooLarge`` when a sweep's results cannot fit in ``MEMORY_FRACTION`` of the
+    available memory, with the --samples that fit."""
+    need, per_sample = sweep(exp, samples, points)
+    avail = available_bytes()
+    if avail is None or need <= MEMORY_FRACTION * avail:
+        return
+    fit = max(0, math.floor((MEMORY_FRACTION * avail - BASE_BYTES) / per_sample))
+    raise TooLarge(
+        f"{samples} samples × {points} grid point(s) of {exp.periods} periods need about "
+        f"{format_bytes(need)} of memory for their results, and {format_bytes(avail)} are "
+        f"available (MemAvailable); give at most --samples {fit} (or fewer grid points or "
+        "periods)"
+    )

@@ -68,6 +68,18 @@ def test_reproduce_too_long_for_memory_is_refused(tmp_path, two_gib, capsys):
     assert not (tmp_path / "r" / "claims.json").exists()
 
 
+def test_sweep_too_large_for_memory_is_refused(tmp_path, two_gib, capsys):
+    config = _write(tmp_path, _small_sweep())
+    assert _sweep(config, tmp_path / "out", "--samples", "10000000", "--chunk", "128") == 2
+    line = _one_line(capsys.readouterr().err)
+    assert "10000000 samples × 4 grid point(s) of 3 periods need about" in line, line
+    fit = int(re.search(r"give at most --samples (\d+)", line).group(1))
+    exp = small_config().experiment
+    need, _ = limits.sweep(exp, fit, 4)
+    assert need <= limits.MEMORY_FRACTION * 2 * GIB < limits.sweep(exp, 2 * fit, 4)[0]
+    assert not (tmp_path / "out").exists()
+
+
 def test_estimate_grows_with_the_periods_and_the_trace():
     exp = small_config().experiment
     a, b = (
