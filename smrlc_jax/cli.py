@@ -241,19 +241,24 @@ def _long(seconds: float | None) -> bool:
     return seconds is None or seconds > PROGRESS_AFTER_S
 
 
-def _simulate_limits(args, exp, run) -> float | None:
-    """Refuse (exit 2) a run whose estimated memory exceeds the available memory; return its
-    expected seconds (``limits``), measured on one period when the estimate says it is long."""
+def _check_simulate_memory(exp) -> None:
+    """Refuse (exit 2) a run whose estimated memory exceeds the available memory (``limits``;
+    the figures' trace, added later by ``_figure_plan``, is bounded by ``TRACE_FIGURE_LIMIT``)."""
+    from smrlc_jax import limits
+
+    try:
+        limits.check_fits(limits.simulation(exp), what="this simulation", periods=exp.periods)
+    except limits.TooLarge as err:
+        raise UsageError(str(err)) from None
+
+
+def _simulate_seconds(exp, run) -> float | None:
+    """The run's expected seconds (``limits``), measured on one period when long."""
     import jax
 
     from smrlc_jax import limits
 
-    platform = jax.default_backend()
-    est = limits.simulation(exp, platform=platform)
-    try:
-        limits.check_fits(est, what="this simulation", periods=exp.periods)
-    except limits.TooLarge as err:
-        raise UsageError(str(err)) from None
+    est = limits.simulation(exp, platform=jax.default_backend())
     return limits.expected_seconds(exp, est, run)
 
 
@@ -270,12 +275,13 @@ def cmd_simulate(args) -> int:
     check_applicable(args, exp.controller)
     out = Path(args.out or default_out(cfg))
     check_writable(out, force=args.force)
+    _check_simulate_memory(exp)  # before any compute
     exp = _figure_plan(args, exp, out)
     key = jax.random.key(cfg.seed)
     run = lambda e: jax.block_until_ready(
         simulate_jit(e, cfg.gains, cfg.plant_params, cfg.nominal_params, cfg.disturbance, key)
     )
-    seconds = _simulate_limits(args, exp, run)  # before the run: memory refused, time estimated
+    seconds = _simulate_seconds(exp, run)
     t0 = time.perf_counter()
     quiet = args.quiet or not _long(seconds)
     with Progress(None, "simulate", quiet=quiet, estimate_s=seconds) as bar:
