@@ -41,7 +41,7 @@ from smrlc_jax.control.learning import update_coefficients
 from smrlc_jax.disturbance import NO_DISTURBANCE, Disturbance
 from smrlc_jax.gains import Gains
 from smrlc_jax.sim import Experiment, Metrics, SimResult
-from smrlc_jax.step import LOOPED_STEPS, Acc, Carry, Inputs, Loop, measure, step
+from smrlc_jax.step import LOOPED_STEPS, Acc, Carry, Inputs, loop_for, measure, step
 
 MAX_STEPS = LOOPED_STEPS
 """Most torque steps per rollout the kernel checks every Δt (held torque noise of more levels
@@ -226,7 +226,6 @@ def _kernel_fn(exp, tabs: _Tables, opt: FusedOptions, dtype, structure, slots, h
     learn_on = exp.controller == "smrlc"
     law = exp.learning
     decay = float(np.exp(-law.leakage * a * dt))
-    lp_alpha = float(1.0 - np.exp(-2 * np.pi * law.lowpass_hz * a * dt))
     u_max = None if exp.torque_limit is None else J.Joints(float(x) for x in exp.torque_limit)
     met_rows = _pow2(4 * n + 1)
     fin_rows = _pow2(2 * n)
@@ -273,26 +272,7 @@ def _kernel_fn(exp, tabs: _Tables, opt: FusedOptions, dtype, structure, slots, h
         gains, params, nominal, dist = trees
         nominal = params if nominal is None else nominal
         dist = NO_DISTURBANCE if dist is None else dist
-        lp = Loop(
-            plant=exp.plant,
-            step_plant=exp.plant,
-            gains=gains,
-            params=params,
-            nominal=nominal,
-            dist=dist,
-            dt=dt,
-            substeps=exp.substeps,
-            integrator=exp.integrator,
-            rolled=False,
-            controller=exp.controller,
-            reaching=exp.reaching,
-            smc_scaling=exp.smc_scaling,
-            delay=exp.delay,
-            law=law,
-            lp_alpha=lp_alpha,
-            u_max=u_max,
-            has_fk=m > 0,
-        )
+        lp = loop_for(exp, gains, params, nominal, dist, u_max, rolled=False)
 
         if learn_on:  # the coefficients start from the given ones (zeros by default)
 

@@ -37,7 +37,7 @@ from smrlc_jax.plants.base import Plant, unrolled_sum
 from smrlc_jax.plants.integrate import INTEGRATORS
 from smrlc_jax.step import Acc as _Acc
 from smrlc_jax.step import Carry as _Carry
-from smrlc_jax.step import Inputs, Loop, measure, step
+from smrlc_jax.step import Inputs, loop_for, measure, step
 
 DTYPES = ("float32", "float64")
 REMAT_LEVELS = ("period", "block", "learning", "acceleration")
@@ -292,7 +292,6 @@ def simulate(
     rolled = exp.rolled
     law = exp.learning
     decay = float(np.exp(-law.leakage * a * dt))  # σ-modification over one learning interval
-    lp_alpha = float(1.0 - np.exp(-2 * np.pi * law.lowpass_hz * a * dt))
     u_max = None if exp.torque_limit is None else jnp.asarray(exp.torque_limit, dtype)
     remat = exp.remat_levels
     # The plant as the integrator sees it. Checkpointing q̈ (an analytic plant's; MJX plants are
@@ -309,26 +308,7 @@ def simulate(
             ),
         )
 
-    lp = Loop(
-        plant=plant,
-        step_plant=step_plant,
-        gains=gains,
-        params=params,
-        nominal=nominal,
-        dist=dist,
-        dt=dt,
-        substeps=exp.substeps,
-        integrator=exp.integrator,
-        rolled=rolled,
-        controller=ctrl,
-        reaching=exp.reaching,
-        smc_scaling=exp.smc_scaling,
-        delay=exp.delay,
-        law=law,
-        lp_alpha=lp_alpha,
-        u_max=u_max,
-        has_fk=has_fk,
-    )
+    lp = loop_for(exp, gains, params, nominal, dist, u_max, step_plant=step_plant, rolled=rolled)
 
     def learn_window(window, r):
         """The learning instant on the window of the coefficients that block's step r touches."""

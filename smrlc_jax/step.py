@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 
 from smrlc_jax import joints as J
 from smrlc_jax.control import feedback
@@ -101,6 +102,31 @@ class Loop:
     lp_alpha: float
     u_max: Any
     has_fk: bool
+
+
+def loop_for(exp, gains, params, nominal, dist, u_max, *, step_plant=None, rolled: bool) -> Loop:
+    """The ``Loop`` of a ``sim.Experiment`` with the driver's traced values (per-joint form)."""
+    law = exp.learning
+    return Loop(
+        plant=exp.plant,
+        step_plant=exp.plant if step_plant is None else step_plant,
+        gains=gains,
+        params=params,
+        nominal=nominal,
+        dist=dist,
+        dt=exp.dt,
+        substeps=exp.substeps,
+        integrator=exp.integrator,
+        rolled=rolled,
+        controller=exp.controller,
+        reaching=exp.reaching,
+        smc_scaling=exp.smc_scaling,
+        delay=exp.delay,
+        law=law,
+        lp_alpha=float(1.0 - np.exp(-2 * np.pi * law.lowpass_hz * exp.a * exp.dt)),
+        u_max=u_max,
+        has_fk=exp.plant.forward_kinematics is not None,
+    )
 
 
 def measure(q, dist, noise):
