@@ -48,7 +48,7 @@ def configs(tmp_path_factory) -> dict:
         }
     }
     sweep = {
-        "sweep": {"experiment": str(exp), "samples": 4096, "seed": 1},
+        "sweep": {"experiment": str(exp), "samples": 16384, "seed": 1},
         "montecarlo": {"plant": mc["plant"]},
     }
     return {
@@ -158,7 +158,7 @@ def _moment(command: str, run: _Run, out: Path, i: int) -> None:
     else:
         time.sleep(5.0)
     if kind == 2:
-        time.sleep(2.0 + 0.5 * i)
+        time.sleep(1.0 + 0.25 * i)
 
 
 @pytest.mark.slow
