@@ -65,11 +65,34 @@ def _parser() -> argparse.ArgumentParser:
         "and last period)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    add_backend_argument(p)
     for name, (module, help_) in PLUGINS.items():
         mod = importlib.import_module(module)
         sp = sub.add_parser(name, help=help_)
         mod.add_arguments(sp)
     return ap
+
+
+def add_backend_argument(p) -> None:
+    """``--backend auto|xla|fused`` (``smrlc_jax.backend``; no JAX import at parse time)."""
+    p.add_argument(
+        "--backend",
+        choices=("auto", "xla", "fused"),
+        default="auto",
+        help="closed-loop backend: 'fused' (the Pallas kernel: closed-form plants, no traces), "
+        "'xla' (every plant and option) or 'auto' (fused on a GPU when the experiment allows it "
+        "and the batch pays; recorded in the results' provenance with the reason)",
+    )
+
+
+def backend_choice(exp, disturbance, batch: int, requested: str):
+    """``backend.choose`` with a refusal as a ``UsageError`` (exit 2) naming the option."""
+    from smrlc_jax import backend
+
+    try:
+        return backend.choose(exp, disturbance, batch, backend=requested)
+    except ValueError as err:
+        raise UsageError(f"--backend {requested}: {err}") from None
 
 
 class _VersionAction(argparse.Action):
@@ -266,6 +289,7 @@ def cmd_simulate(args) -> int:
     import jax
 
     from smrlc_jax import interrupt
+    from smrlc_jax.backend import simulate_batch
     from smrlc_jax.progress import Progress
     from smrlc_jax.results import check_writable, simulation_record, write_json
     from smrlc_jax.sim import simulate_jit
@@ -276,11 +300,23 @@ def cmd_simulate(args) -> int:
     out = Path(args.out or default_out(cfg))
     check_writable(out, force=args.force)
     _check_simulate_memory(exp)  # before any compute
-    exp = _figure_plan(args, exp, out)
+    choice = backend_choice(exp, cfg.disturbance, 1, args.backend)
     key = jax.random.key(cfg.seed)
-    run = lambda e: jax.block_until_ready(
-        simulate_jit(e, cfg.gains, cfg.plant_params, cfg.nominal_params, cfg.disturbance, key)
-    )
+    if choice.backend == "fused":  # metrics only: the per-period figure, no e, s, u traces
+        run = lambda e: jax.tree_util.tree_map(
+            lambda x: x[0],
+            jax.block_until_ready(
+                simulate_batch(
+                    e, cfg.gains, cfg.plant_params, cfg.nominal_params, cfg.disturbance, key,
+                    backend="fused",
+                )[0]
+            ),
+        )  # fmt: skip
+    else:
+        exp = _figure_plan(args, exp, out)
+        run = lambda e: jax.block_until_ready(
+            simulate_jit(e, cfg.gains, cfg.plant_params, cfg.nominal_params, cfg.disturbance, key)
+        )
     seconds = _simulate_seconds(exp, run)
     t0 = time.perf_counter()
     quiet = args.quiet or not _long(seconds)
@@ -288,6 +324,11 @@ def cmd_simulate(args) -> int:
         res = interrupt.call(run, exp, tick=bar.tick)
     wall = time.perf_counter() - t0
     rec = simulation_record(cfg, res, wall_s=wall)
+    rec["provenance"] = {
+        "backend": choice.backend,
+        "backend_requested": choice.requested,
+        "backend_reason": choice.reason,
+    }
     print(
         f"{cfg.name}: {exp.controller} on {exp.plant.name}, {exp.periods} periods of {exp.T} s, dt = {exp.dt} s"
     )

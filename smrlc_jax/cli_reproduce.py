@@ -59,6 +59,9 @@ def add_arguments(p) -> None:
     )
     p.add_argument("--jobs", type=int, help="simulations compiled in parallel (default: CPU count)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    from smrlc_jax.cli import add_backend_argument
+
+    add_backend_argument(p)
 
 
 def read_plan() -> dict:
@@ -457,7 +460,7 @@ def run(args) -> int:
     import jax
 
     from smrlc_jax import claims as cl
-    from smrlc_jax.cli import UsageError
+    from smrlc_jax.cli import UsageError, backend_choice
     from smrlc_jax.results import (
         check_writable,
         provenance,
@@ -481,6 +484,11 @@ def run(args) -> int:
     plan, paper = read_plan(), read_paper()
     groups = {"base": run_configs(plan, periods=args.periods, dtype=args.dtype)}
     base = groups["base"]["circle"]["smrlc"]
+    # The claims read full-rate traces (the start of period 1, the corners, the end point), which
+    # only the XLA backend returns: 'fused' is refused here, 'auto' records why it is XLA.
+    choice = backend_choice(
+        dataclasses.replace(base.experiment, trace=True), base.disturbance, 1, args.backend
+    )
     P = base.experiment.periods
     sens = plan["sensitivity"]
     variants = {"baseline": (base.plant_params, base.nominal_params, "the experiment files")}
@@ -546,7 +554,12 @@ def run(args) -> int:
         "provenance": provenance(
             config={n: labels["smrlc"].resolved for n, labels in groups["base"].items()},
             seed=base.seed,
-        ),
+        )
+        | {
+            "backend": choice.backend,
+            "backend_requested": choice.requested,
+            "backend_reason": choice.reason,
+        },
         "plan": plan,
         "paper_data": "data/paper/liu_lee_2000.toml",
         "runs": run_records,
