@@ -51,6 +51,7 @@ def test_saved_outputs_state_the_verdicts():
     _check_verdicts(s)
 
 
+@pytest.mark.slow  # a fresh kernel and the quick settings: about a minute
 def test_notebook_runs(tmp_path, monkeypatch):
     monkeypatch.setenv("SMRLC_NOTEBOOK_FAST", "1")
     nb = execute("bound_check", NB_DIR)

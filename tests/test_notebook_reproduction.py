@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from tests.notebook_helpers import assert_paired, execute, images
 
 PERIODS = 2
@@ -14,6 +16,7 @@ def test_ipynb_and_py_are_in_sync():
     assert_paired("paper_reproduction")
 
 
+@pytest.mark.slow  # a fresh kernel and the quick settings: about a minute
 def test_notebook_runs(tmp_path, monkeypatch):
     out = tmp_path / "reproduction"
     monkeypatch.setenv("SMRLC_NOTEBOOK_PERIODS", str(PERIODS))
