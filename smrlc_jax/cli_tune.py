@@ -88,7 +88,10 @@ BUDGETS = ("compute", "evaluations")
 
 
 def add_arguments(p) -> None:
+    from smrlc_jax.cli import add_backend_argument
+
     p.add_argument("--config", required=True, help="tuning TOML (e.g. tuning/configs/*.toml)")
+    add_backend_argument(p)
     p.add_argument("--steps", type=int, help="optimiser budget: steps (overrides [tune].steps)")
     p.add_argument("--out", help=f"output folder (default {OUT_ROOT}/<name>)")
     p.add_argument("--force", action="store_true", help="replace results already in the folder")
@@ -430,10 +433,21 @@ def setup_from_dict(raw: dict, *, base_dir, name: str, steps=None, path=None) ->
     )
 
 
-def build(setup: Setup, devices=None):
+def _backend_record(problem) -> dict:
+    """Which backend the forward evaluations of the training batch ran on, and why (the
+    gradient runs on XLA: the fused kernel is forward only)."""
+    from smrlc_jax.backend import choose
+
+    c = choose(problem.batch_experiment, problem.batch.disturbance, problem.batch.size,
+               backend=problem.backend)  # fmt: skip
+    return {"backend": c.backend, "requested": c.requested, "reason": c.reason, "gradient": "xla"}
+
+
+def build(setup: Setup, devices=None, backend: str = "auto"):
     """(Problem, held-out SampleBatch or None) for a ``Setup``. The held-out samples are the
     indices after the training ones in the same seeded stream: never used in training.
-    devices: the local devices the samples are split over (``tune.Problem.devices``)."""
+    devices: the local devices the samples are split over (``tune.Problem.devices``); backend:
+    of the forward evaluations (``tune.Problem.backend``)."""
     from smrlc_jax import tune
 
     cfg = setup.cfg
@@ -473,6 +487,7 @@ def build(setup: Setup, devices=None):
         train_periods=setup.train_periods,
         gradient=setup.gradient,
         devices=devices,
+        backend=backend,
     )
     return problem, held
 
@@ -819,9 +834,14 @@ def _run(args, where: dict) -> int:
         check_writable(out / f, force=args.force or args.resume)
     resume = _load_checkpoint(args, out, setup)
     try:
-        problem, held = build(setup, devices=jax.local_devices())
+        problem, held = build(setup, devices=jax.local_devices(), backend=args.backend)
     except ValueError as err:
         raise ConfigError(f"[tune]: {err}") from None
+    from smrlc_jax.cli import backend_choice
+
+    backend_choice(
+        problem.batch_experiment, problem.batch.disturbance, problem.batch.size, args.backend
+    )  # fmt: skip  (refuses an unsupported --backend fused: exit 2)
     if resume is not None:
         split = problem.sample_split()
         _check_devices(out, resume, len(split[0].devices) if split else 1)
@@ -953,6 +973,7 @@ def _run(args, where: dict) -> int:
         },
         "gradient_cost_multiple": multiple,
         "gradient_mode": problem.gradient_mode,
+        "forward_backend": _backend_record(problem),
         "sample_devices": share_devices,
         "baseline": baseline,
         "provenance": provenance(config=setup.cfg.resolved, seed=setup.seed),

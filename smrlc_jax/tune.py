@@ -51,6 +51,7 @@ import numpy as np
 import optax
 
 from smrlc_jax import derivatives, interrupt, sample_split, theorem
+from smrlc_jax.backend import check_backend, choose
 from smrlc_jax.compile_options import ExperimentJit
 from smrlc_jax.disturbance import (
     Disturbance,
@@ -771,10 +772,15 @@ class Problem:
     # jax.config.update("jax_num_cpu_devices", n) before JAX's first computation. Splits the
     # forward passes and the reverse-mode gradient; forward mode runs on the first device.
     devices: tuple | None = None
+    # Backend of the forward evaluations (held-out, candidate selection, random search, the
+    # gradient's timing reference): 'auto' | 'xla' | 'fused' (``smrlc_jax.backend``). The
+    # gradient itself always runs on XLA (the fused kernel is forward only).
+    backend: str = "auto"
 
     def __post_init__(self):
         exp = self.experiment
         gradient_mode(self.gradient)
+        check_backend(self.backend)
         if self.devices is not None:
             self.devices = tuple(self.devices)
             if not self.devices:
@@ -898,6 +904,15 @@ def objective(problem: Problem, theta: dict, delta=None):
 def _observe_samples(problem: Problem, exp: Experiment, gains: Gains, batch, torque_stats, group):
     """``observe`` of ``batch`` (the training batch or another), split over the problem's devices
     when it has several (forward only; ``group(n)`` gives each share's group size)."""
+    if not torque_stats:  # the fused kernel returns metrics only
+        choice = choose(exp, batch.disturbance, batch.size, backend=problem.backend)
+        if choice.backend == "fused":
+            from smrlc_jax.fused import simulate_fused
+
+            res = simulate_fused(
+                exp, gains, batch.plant_params, batch.nominal_params, batch.disturbance, batch.keys
+            )
+            return Observation(res.metrics, res.diverged, None, None)
     split = problem.sample_split(batch)
     if split is None:
         return observe(exp, gains, batch, torque_stats, group(batch.size))

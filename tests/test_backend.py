@@ -68,3 +68,35 @@ def test_sweep_samples_agree_across_backends_chunks_and_devices(tiny):
     np.testing.assert_allclose(a.rms_error, ref.rms_error, rtol=2e-2)
     np.testing.assert_allclose(a.max_abs_error, ref.max_abs_error, rtol=2e-2)
     assert not runs["fused", 8].diverged.any()
+
+
+@pytest.mark.slow
+def test_tune_forward_evaluations_on_the_fused_backend(tmp_path):
+    """`smrlc tune --backend fused`: the held-out and random-search evaluations run on the kernel
+    (recorded in summary.json), the gradient on XLA, and the results equal --backend xla's to
+    the float32 spread."""
+    import json
+
+    from smrlc_jax.cli import main
+    from tests.test_tune import _tiny_tuning
+
+    cfg, _ = _tiny_tuning(tmp_path, steps=2)
+    out = {}
+    for be in ("fused", "xla"):
+        args = ["tune", "--config", str(cfg), "--out", str(tmp_path / be), "--quiet"]
+        assert main([*args, "--backend", be]) == 0
+        out[be] = json.loads((tmp_path / be / "summary.json").read_text())
+    assert out["fused"]["forward_backend"]["backend"] == "fused"
+    assert out["fused"]["forward_backend"]["gradient"] == "xla"
+    assert out["xla"]["forward_backend"]["backend"] == "xla"
+    f, x = out["fused"]["evaluations"], out["xla"]["evaluations"]
+    for split in f:
+        for k in ("before", "after"):
+            if k in f[split]:
+                assert f[split][k]["loss"] == pytest.approx(x[split][k]["loss"], rel=1e-2), (
+                    split,
+                    k,
+                )
+    assert out["fused"]["loss_ratio_after_over_before"] == pytest.approx(
+        out["xla"]["loss_ratio_after_over_before"], rel=1e-2
+    )
