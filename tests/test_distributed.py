@@ -234,7 +234,7 @@ def test_two_processes_give_the_one_process_bits(two, reference):
     for i in range(2):
         assert "exit codes: 0 130 0" in two.out(i), two.logs()
     assert "process 1 of 2: done; process 0 wrote the results" in two.out(1)
-    assert "last period" in two.out(0) and "last period" not in two.out(1)  # one table
+    assert "last-period" in two.out(0) and "last-period" not in two.out(1)  # one table
     whole = two.tmp / "whole"
     _assert_same_bits(whole, reference)
     _, prov = _summary(whole)
