@@ -5,7 +5,8 @@ death (a negative return code: the segmentation faults of issue 23) or a traceba
 The default suite sends one SIGINT to one ``simulate``; the slow suite sends 10 to each of
 ``tune``, ``sweep``, ``simulate`` and ``reproduce`` at several moments: while it compiles (on
 its first line), during the first step or chunk, and later. The sizes are conftest's small
-circle, a few samples and periods.
+circle, a few samples and periods. The helper itself (``smrlc_jax.interrupt``): the flag, the
+notice, the boundary check, and a second Ctrl-C that stops at once.
 """
 
 from __future__ import annotations
@@ -176,3 +177,57 @@ def test_ctrl_c_at_any_moment_exits_130(configs, tmp_path, command):
         codes.append(rc)
         _check_stopped(rc, run, command)
     assert codes == [130] * 10
+
+
+def test_flag_handler_in_process(capsys):
+    """Inside ``handling_sigint`` a SIGINT raises nothing where it lands: it prints one notice,
+    ``check`` raises ``Interrupted`` (a KeyboardInterrupt) at the boundary, and the old handler
+    comes back afterwards."""
+    from smrlc_jax import interrupt
+
+    before = signal.getsignal(signal.SIGINT)
+    with interrupt.handling_sigint("demo", "this step"):
+        interrupt.check()  # nothing requested yet
+        signal.raise_signal(signal.SIGINT)
+        assert interrupt.stop_requested()
+        with pytest.raises(interrupt.Interrupted):
+            interrupt.check()
+        assert interrupt.call(lambda x: 2 * x, 21) == 42  # graceful: the unit still finishes
+    assert signal.getsignal(signal.SIGINT) is before and not interrupt.stop_requested()
+    err = capsys.readouterr().err
+    assert err.strip() == (
+        "smrlc demo: interrupted; stopping after this step (Ctrl-C again to stop at once)"
+    )
+
+
+SECOND_CTRL_C = """
+import time
+from smrlc_jax import interrupt
+with interrupt.handling_sigint("demo", "this step"):
+    print("ready", flush=True)
+    interrupt.call(time.sleep, 60)
+"""
+
+
+@pytest.mark.parametrize("presses", [1, 2])
+def test_second_ctrl_c_stops_at_once(tmp_path, presses):
+    """Graceful mode: one Ctrl-C lets a 60 s unit go on; a second ends the process at once
+    (exit 130, flushed, no traceback). No JAX: the helper alone."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen(
+        [sys.executable, "-c", SECOND_CTRL_C], env=env, text=True, cwd=tmp_path,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    assert proc.stdout.readline().strip() == "ready"
+    for _ in range(presses):
+        time.sleep(0.3)
+        proc.send_signal(signal.SIGINT)
+    try:
+        rc = proc.wait(timeout=3)
+    except subprocess.TimeoutExpired:
+        assert presses == 1  # one press: the unit is let finish
+        proc.send_signal(signal.SIGINT)
+        rc = proc.wait(timeout=10)
+    err = proc.stderr.read()
+    assert rc == 130 and "Traceback" not in err, err
+    assert err.strip().splitlines()[-1] == "smrlc demo: stopped at once", err
