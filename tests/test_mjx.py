@@ -127,10 +127,9 @@ def test_mjx_rtz_circle_matches_analytic_closed_loop_float64():
         _close(getattr(rm.metrics, k), getattr(ra.metrics, k), CLOSED_LOOP_RTOL_F64, 1e-12, k)
 
 
-def test_mjx_programs_compile_without_cpu_fusion_emitters_and_agree():
+def test_mjx_programs_compile_without_cpu_fusion_emitters():
     """MJX plants name their CPU compiler options (fusion emitters off); simulate_jit uses them
-    on the CPU, analytic plants keep the plain jit; with and without the options, and inside a
-    user's own jax.jit (where JAX allows no options), the float64 results agree."""
+    on the CPU, analytic plants keep the plain jit (no compilation: the choice only)."""
     from smrlc_jax.compile_options import plant_compiler_options
 
     mj = _load("rtz_circle_mjx", small=True, experiment={"dtype": "float64", "periods": 1})
@@ -142,6 +141,13 @@ def test_mjx_programs_compile_without_cpu_fusion_emitters_and_agree():
         "xla_cpu_use_fusion_emitters": False
     }
     assert simulate_jit.jit_for(mj.experiment) is not simulate_jit._plain
+
+
+@pytest.mark.slow  # three compilations of an MJX closed loop
+def test_mjx_programs_with_and_without_cpu_options_agree():
+    """With and without the CPU compiler options, and inside a user's own jax.jit (where JAX
+    allows no options), the float64 results agree."""
+    mj = _load("rtz_circle_mjx", small=True, experiment={"dtype": "float64", "periods": 1})
     with jax.enable_x64(True):
         args = (mj.experiment, mj.gains, mj.plant_params)
         with_opts = simulate_jit(*args).metrics
@@ -164,7 +170,10 @@ def _full_m(m, d):
     return M
 
 
-@pytest.mark.parametrize("name", ["rtz", "planar2", "arm6"])
+@pytest.mark.parametrize(
+    "name",
+    ["rtz", "planar2", pytest.param("arm6", marks=pytest.mark.slow)],  # arm6: a minute to compile
+)
 def test_matches_c_engine_float64(name):
     """mj_forward's M, qfrc_bias, qacc and site, and one control interval as ZOH_SUBSTEPS
     mj_steps of the model's timestep, on the same states, with ctrl = u and the plant's smooth
@@ -250,15 +259,27 @@ def _puma_dh(q):
 
 
 def test_arm6_matches_puma560_dh_table_float64():
+    """M(q), G(q) and the wrist centre at random q (its own small program: M, the bias at q̇ = 0
+    and the site, a third of the compilation of ``_quantities``)."""
     qs = np.random.default_rng(4).uniform(-np.pi, np.pi, (N_STATES, 6))
-    zeros = np.zeros_like(qs)
-    got = _evaluate("arm6", (qs, zeros, zeros))
+    plant = _plant("arm6")
+    with jax.enable_x64(True):
+        p = plant.default_params()
+        f = jax.jit(
+            jax.vmap(
+                lambda q: dict(
+                    M=plant.mass_matrix(p, q),
+                    bias=plant.bias(p, q, jnp.zeros_like(q)),
+                    x=plant.forward_kinematics(q),
+                )
+            )
+        )
+        got = jax.tree_util.tree_map(np.asarray, f(jnp.asarray(qs)))
     for i, q in enumerate(qs):
         M_ref, G_ref, x_ref = _puma_dh(q)
         _close(got["M"][i], M_ref, 0, DH_ATOL_F64, "M")
         _close(got["bias"][i], G_ref, 0, DH_ATOL_F64, "G (the bias at q̇ = 0)")
         _close(got["x"][i], x_ref, 0, DH_ATOL_F64, "wrist centre")
-    plant, _ = _compiled("arm6")
     assert plant.joint_units == ("rad",) * 6 and plant.inverse_kinematics is None
 
 
@@ -327,6 +348,35 @@ def test_parameters_are_traced_not_baked_in():
 # --- gradients of a closed-loop rollout ------------------------------------------------------
 
 
+def test_grad_of_one_plant_step_matches_finite_differences_float64():
+    """d/d(u scale) and d/d(M4) of a weighted sum of (q, q̇) after one step of the MJX plant
+    (one substep of the model's timestep) at random states: the small version of the
+    closed-loop gradient check below (four substeps compile five times longer)."""
+    plant = _plant("rtz")
+    h = float(pmjx.describe(plant).mj_model.opt.timestep)
+    q, qd, u = _states(3, seed=6, slides=(1,))
+    with jax.enable_x64(True):
+        p = plant.default_params()
+        q, qd, u = jnp.asarray(q), jnp.asarray(qd), jnp.asarray(u)
+        w = jnp.arange(1.0, 7.0)
+
+        def loss(x):
+            pp = p._replace(body_mass=jnp.asarray(p.body_mass).at[3].set(x[1]))
+            one = lambda a, b, c: w @ jnp.concatenate(step(plant, pp, a, b, x[0] * c, h, 1))
+            return jnp.sum(jax.vmap(one)(q, qd, u))
+
+        x0 = jnp.array([1.0, 4.0])
+        f = jax.jit(jax.value_and_grad(loss))
+        grad = f(x0)[1]
+        fd = []
+        for i in range(2):
+            e = jnp.zeros(2).at[i].set(FD_STEP * x0[i])
+            fd.append((f(x0 + e)[0] - f(x0 - e)[0]) / (2 * FD_STEP * x0[i]))
+    assert np.all(np.abs(np.asarray(grad)) > 0)
+    np.testing.assert_allclose(grad, np.asarray(fd), rtol=GRAD_FD_RTOL_F64)
+
+
+@pytest.mark.slow  # a minute and a half to compile; the one-step gradient above is the quick one
 def test_grad_of_closed_loop_rollout_matches_finite_differences_float64():
     """d(loss)/d(K scale) and d(loss)/d(M4) through a short SMRLC rollout on the MJX plant.
 
@@ -363,6 +413,7 @@ def test_grad_of_closed_loop_rollout_matches_finite_differences_float64():
 # --- the 6-DOF arm learns (Conclusion 7) -----------------------------------------------------
 
 
+@pytest.mark.slow  # 4 periods of 2000 steps of the 6-DOF arm: a minute and a half
 def test_arm6_learns_with_the_same_shape_functions_on_every_joint():
     """SMRLC on the PUMA arm (arm6_joint_mjx.toml shortened to 4 s periods at 500 Hz): every
     joint's per-period max error falls period after period, to ≤ 0.6 of period 1's by period 4."""

@@ -185,10 +185,9 @@ def test_integrators_converge_to_each_other():
     q0, qd0, u = jnp.array([0.2, 0.5]), jnp.array([0.0, 0.0]), jnp.array([1.0, 0.2])
 
     def run(method, substeps):
-        def roll(q, qd):
-            for _ in range(50):
-                q, qd = step(PLANAR2, p, q, qd, u, 0.002, substeps, method)
-            return q
+        def roll(q, qd):  # 50 steps in a loop (not unrolled: one step's code to compile)
+            body = lambda _, x: step(PLANAR2, p, *x, u, 0.002, substeps, method)
+            return jax.lax.fori_loop(0, 50, body, (q, qd))[0]
 
         return np.asarray(jax.jit(roll)(q0, qd0))
 

@@ -191,6 +191,7 @@ def two_devices(tmp_path_factory) -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow  # a subprocess compiles the split gradient anew: two minutes
 def test_gradient_over_two_cpu_devices_equals_one(two_devices):
     r = two_devices
     assert r["devices"] == ["cpu:0", "cpu:1"] and r["sizes"] == [8, 9]
@@ -199,6 +200,7 @@ def test_gradient_over_two_cpu_devices_equals_one(two_devices):
     assert r["grad_max_rel"] <= 1e-4
 
 
+@pytest.mark.slow  # a subprocess compiles the split gradient anew: two minutes
 def test_tune_command_splits_the_training_samples(two_devices):
     r = two_devices
     assert r["cli_rc"] == 0
