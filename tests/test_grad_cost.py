@@ -5,6 +5,7 @@ roundoff and central finite differences in float64. The cost itself is benchmark
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -58,16 +59,23 @@ def test_forward_bit_identical_with_checkpointing(remat):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-def test_gradient_equal_with_and_without_checkpointing_float32():
-    cfg, exp = _exp(False)
+@functools.cache
+def _grad_f32(remat) -> np.ndarray:
+    """∇ of ``_loss`` at x = (1.1, 0.9, 1.2), float32, with ``remat`` (compiled once per level)."""
+    cfg, exp = _exp(remat)
     x = jnp.asarray([1.1, 0.9, 1.2], jnp.float32)
-    grads = {
-        r: np.asarray(jax.jit(jax.grad(_loss(cfg, dataclasses.replace(exp, remat=r))))(x))
-        for r in (False, "block", "learning", True, NESTED)
-    }
-    assert np.all(np.abs(grads[False]) > 0)
-    for r in ("block", "learning", True, NESTED):
-        np.testing.assert_allclose(grads[r], grads[False], rtol=2e-4, atol=1e-7, err_msg=str(r))
+    return np.asarray(jax.jit(jax.grad(_loss(cfg, exp)))(x))
+
+
+@pytest.mark.parametrize(
+    "remat",
+    [True, NESTED]
+    + [pytest.param(r, marks=pytest.mark.slow) for r in ("block", "learning")],  # 2 compilations
+)
+def test_gradient_equal_with_and_without_checkpointing_float32(remat):
+    ref = _grad_f32(False)
+    assert np.all(np.abs(ref) > 0)
+    np.testing.assert_allclose(_grad_f32(remat), ref, rtol=2e-4, atol=1e-7, err_msg=str(remat))
 
 
 @pytest.mark.parametrize("remat", [True, NESTED])
