@@ -100,3 +100,58 @@ def test_tune_forward_evaluations_on_the_fused_backend(tmp_path):
     assert out["fused"]["loss_ratio_after_over_before"] == pytest.approx(
         out["xla"]["loss_ratio_after_over_before"], rel=1e-2
     )
+
+
+SWEEP = """
+[sweep]
+name = "backends"
+experiment = "{exp}"
+samples = 8
+seed = 1
+[overrides.experiment]
+periods = 1
+[overrides.timing]
+dt = 0.002
+substeps = 2
+[overrides.trajectory]
+T = 1.0
+v_max = 0.9
+[overrides.learning]
+N = 20
+[montecarlo]
+q0_offset = {{ dist = "normal", mean = 0.0, std = 1e-3 }}
+meas_noise = [1e-5, 1e-6, 1e-6]
+[montecarlo.torque_noise]
+std = [0.1, 1.0, 1.0]
+[montecarlo.periodic]
+harmonics = 1
+amplitude = {{ dist = "uniform", low = 0.0, high = 1.0 }}
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("be", ["fused", "xla"])
+def test_sweep_bits_do_not_depend_on_device_count_or_chunk(tmp_path, be):
+    """`smrlc sweep --backend BE` over 1 and 4 CPU devices, chunks 8 and 4: the same samples,
+    bit for bit (the in-loop noise is keyed by sample, step and joint, not by the layout)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    exp = Path(__file__).resolve().parents[1] / "data" / "experiments" / "rtz_circle.toml"
+    cfg = tmp_path / "sweep.toml"
+    cfg.write_text(SWEEP.format(exp=exp))
+    runs = {}
+    for devices, chunk in ((1, 8), (4, 8), (4, 4)):
+        out = tmp_path / f"d{devices}_c{chunk}"
+        cmd = [sys.executable, "-m", "smrlc_jax", "sweep", "--config", str(cfg), "--out", str(out),
+               "--backend", be, "--cpu-devices", str(devices), "--chunk", str(chunk), "--no-plots",
+               "--quiet"]  # fmt: skip
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr
+        with np.load(out / "samples.npz") as z:
+            runs[devices, chunk] = {k: z[k] for k in z.files}
+    ref = runs[1, 8]
+    for key, run in runs.items():
+        for name, arr in ref.items():
+            np.testing.assert_array_equal(run[name], arr, err_msg=f"{key} {name}")
