@@ -69,7 +69,7 @@ def add_arguments(p) -> None:
         "ignored on GPU; the results do not depend on it)",
     )
     g = p.add_argument_group(
-        "several processes (jax.distributed; README: Running on a cluster)",
+        "several processes (jax.distributed; docs/cluster.md)",
         "start the same command in every process, each with its own --process-id; "
         "process 0 writes the results",
     )
