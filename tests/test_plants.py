@@ -40,7 +40,8 @@ def test_christoffel_equals_closed_form(closed, lagr):
 def test_closed_form_bias_equals_matrix_form(closed, lagr, module):
     """C q̇ + G: the closed-form vector equals the closed-form C's and the Christoffel C's matrix
     form; the plant's ``bias`` (matrix-form values, closed-form derivatives) has the matrix
-    form's values bit for bit and its reverse-mode derivative to float32 rounding."""
+    form's values bit for bit and its reverse-mode derivative to float32 rounding. Compiled, as
+    the simulation uses them (less than half the time of running them op by op)."""
     assert closed.bias_fn is not None and lagr.bias_fn is None
     p = closed.default_params()
     q, qd = _states(closed, seed=4)
@@ -56,18 +57,24 @@ def test_closed_form_bias_equals_matrix_form(closed, lagr, module):
         return matrix_form(closed, a, b)
 
     np.testing.assert_array_equal(
-        jax.vmap(lambda a, b: closed.bias(p, a, b))(q, qd), jax.vmap(closed_mat)(q, qd)
+        jax.jit(jax.vmap(lambda a, b: closed.bias(p, a, b)))(q, qd),
+        jax.jit(jax.vmap(closed_mat))(q, qd),
     )
     for other in (closed_mat, lambda a, b: matrix_form(lagr, a, b)):
         np.testing.assert_allclose(
-            jax.vmap(closed_vec)(q, qd), jax.vmap(other)(q, qd), rtol=RTOL_F32, atol=1e-5
+            jax.jit(jax.vmap(closed_vec))(q, qd),
+            jax.jit(jax.vmap(other))(q, qd),
+            rtol=RTOL_F32,
+            atol=1e-5,
         )
-        g1 = jax.vmap(jax.grad(lambda a, b: w @ closed.bias(p, a, b), argnums=(0, 1)))(q, qd)
-        g2 = jax.vmap(jax.grad(lambda a, b, f=other: w @ f(a, b), argnums=(0, 1)))(q, qd)
+        g1 = jax.jit(jax.vmap(jax.grad(lambda a, b: w @ closed.bias(p, a, b), argnums=(0, 1))))(
+            q, qd
+        )
+        g2 = jax.jit(jax.vmap(jax.grad(lambda a, b, f=other: w @ f(a, b), argnums=(0, 1))))(q, qd)
         for x, y in zip(g1, g2, strict=True):
             np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-4)
-    j1 = jax.jacfwd(lambda a: closed.bias(p, a, qd[0]))(q[0])
-    j2 = jax.jacfwd(lambda a: closed_mat(a, qd[0]))(q[0])
+    j1 = jax.jit(jax.jacfwd(lambda a: closed.bias(p, a, qd[0])))(q[0])
+    j2 = jax.jit(jax.jacfwd(lambda a: closed_mat(a, qd[0])))(q[0])
     np.testing.assert_allclose(j1, j2, rtol=1e-4, atol=1e-4)
 
 
