@@ -67,9 +67,9 @@ def unsupported(exp: Experiment, disturbance: Disturbance | None = None) -> list
     problems = []
     if not exp.plant.per_joint:
         problems.append(
-            f"plant = {exp.plant.name!r}: the fused kernel runs the closed-form plants written per "
-            "joint (rtz, planar2, with or without a Stribeck term); the Lagrangian (autodiff) and "
-            "MJX plants run on backend='xla'"
+            f"plant = {exp.plant.name!r}: the fused kernel runs plants written per joint "
+            "(Plant.per_joint: rtz, planar2 and their Lagrangian forms, with or without a Stribeck "
+            "term); MJX plants and M(q) functions not written per joint run on backend='xla'"
         )
     if exp.trace:
         problems.append("trace = True: the fused kernel returns per-period metrics only")
@@ -88,12 +88,12 @@ def check_supported(
 ) -> None:
     """Raise ``ValueError`` naming every option the fused kernel does not support (no compute).
 
-    Supported: the closed-form plants (``Plant.per_joint``: R-θ-Z, two-link arm, either with a
-    Stribeck term); every controller, reaching law, learning law (banded or dense) and robust
+    Supported: the plants written per joint (``Plant.per_joint``: the R-θ-Z robot and the
+    two-link arm in closed form and as Lagrangian plants, any with a Stribeck term); every
+    controller, reaching law, learning law (banded or dense) and robust
     option; the one-sample delay; both integrators with any substeps; torque limits; every
     disturbance and sensor model of ``smrlc_jax.disturbance`` (at most ``MAX_STEPS`` torque
-    steps); float32 and float64. Not supported: the Lagrangian and MJX plants, traces;
-    gradients (forward only).
+    steps); float32 and float64. Not supported: MJX plants, traces; gradients (forward only).
     """
     problems = unsupported(exp, disturbance)
     if not (isinstance(block_size, int) and block_size >= 1 and block_size & (block_size - 1) == 0):

@@ -162,11 +162,48 @@ def test_options_float64(name):
         np.testing.assert_allclose(res.coeffs, ref.coeffs, rtol=0, atol=v["rtol"] * scale)
 
 
+def _user_plant():
+    """A Lagrangian plant from a user's M(q) that is not marked per-joint (the default)."""
+    from smrlc_jax.plants import rtz
+    from smrlc_jax.plants.base import lagrangian_plant
+
+    return lagrangian_plant(
+        name="user_rtz",
+        joint_names=("theta", "R", "Z"),
+        joint_units=("rad", "m", "m"),
+        mass_matrix=rtz.mass_matrix,
+        potential=rtz.potential,
+        friction=rtz.friction,
+        default_params=rtz.default_params,
+    )
+
+
+@pytest.mark.parametrize("plant_name", ["rtz_lagrangian", "planar2_lagrangian"])
+def test_lagrangian_plants_float64(plant_name):
+    """The autodiff plants (C from M(q) by Christoffel symbols, G = ∇U) in the kernel: one JVP
+    per joint in place of the Jacobian; equal to vmap(simulate) to rounding."""
+    from smrlc_jax import config
+
+    path = None if plant_name.startswith("rtz") else "data/experiments/planar2_circle.toml"
+    sections = {} if path is None else dict(timing={"dt": 0.002, "substeps": 2}, learning={"N": 20})
+    cfg = (
+        small_config(experiment={"periods": 2})
+        if path is None
+        else config.load(path, experiment={"periods": 2}, **sections)
+    )
+    with jax.enable_x64(True):
+        exp = dataclasses.replace(cfg.experiment, dtype="float64", plant=PLANTS[plant_name])
+        params = _params(cfg)
+        ref = _reference(exp, cfg.gains, params, cfg.nominal_params)
+        res = simulate_fused(exp, cfg.gains, params, cfg.nominal_params, block_size=BLOCK)
+        _assert_close(res, ref, FUSED_F64_RTOL)
+
+
 def test_unsupported_options_are_named(base):
     exp = base.experiment
-    lagr = dataclasses.replace(exp, plant=PLANTS["rtz_lagrangian"])
-    with pytest.raises(ValueError, match="backend='fused'.*plant = 'rtz_lagrangian'"):
-        check_supported(lagr)
+    user = dataclasses.replace(exp, plant=_user_plant())
+    with pytest.raises(ValueError, match="backend='fused'.*plant = 'user_rtz'"):
+        check_supported(user)
     with pytest.raises(ValueError, match=r"trace = True"):
         check_supported(dataclasses.replace(exp, trace=True))
     many = Disturbance(step_times=jnp.arange(100.0), step_torques=jnp.zeros((100, 3)))
@@ -359,4 +396,17 @@ def test_triton_lowering_every_disturbance(base, plant_name):
     lowered = fused._simulate_fused.trace(exp, opt, gains, params, None, dist, keys, None).lower(
         lowering_platforms=("cuda",)
     )
+    assert "triton" in lowered.as_text()
+
+
+@pytest.mark.skipif(not _cross_lowering_available(), reason="needs a GPU or jaxlib ≤ 0.10.2")
+def test_triton_lowering_lagrangian(base):
+    """The autodiff plant (JVPs of M(q) and U(q) in the kernel body) lowers to Triton."""
+    from smrlc_jax import fused
+
+    exp = dataclasses.replace(base.experiment, plant=PLANTS["rtz_lagrangian"], controller="smc")
+    opt = fused.FusedOptions(block_size=128, interpret=False)
+    lowered = fused._simulate_fused.trace(
+        exp, opt, base.gains, _params(base, 200), base.nominal_params, None, None, None
+    ).lower(lowering_platforms=("cuda",))
     assert "triton" in lowered.as_text()

@@ -267,6 +267,8 @@ def christoffel_coriolis(mass_matrix: Callable) -> Callable:
     """
 
     def coriolis(p, q, qd):
+        if J.is_joints(q):  # per-joint form: ∂M/∂q_k as the tangent along joint k
+            return _christoffel_joints(mass_matrix, p, q, qd)
         dM = jax.jacfwd(lambda x: mass_matrix(p, x))(q)  # dM[i, j, k] = ∂M_ij/∂q_k
         return 0.5 * (
             jnp.einsum("ijk,k->ij", dM, qd)
@@ -275,6 +277,46 @@ def christoffel_coriolis(mass_matrix: Callable) -> Callable:
         )
 
     return coriolis
+
+
+def _unit(q, k):
+    """The tangent e_k of a ``Joints`` q (ones on joint k, zeros elsewhere)."""
+    return J.Joints(jnp.ones_like(v) if j == k else jnp.zeros_like(v) for j, v in enumerate(q))
+
+
+def _christoffel_joints(mass_matrix, p, q, qd):
+    """``christoffel_coriolis`` for ``Joints``: one JVP of M(q) per joint (no Jacobian array)."""
+    n = len(q)
+    q = J.Joints(jnp.asarray(v) for v in q)
+    dtype = jnp.result_type(*q)
+    as_arrays = lambda A: jax.tree_util.tree_map(lambda v: jnp.asarray(v, dtype), A)  # no int 0s
+    M = lambda x: as_arrays(mass_matrix(p, x))
+    dM = [jax.jvp(M, (q,), (_unit(q, k),))[1] for k in range(n)]
+    e = lambda k, i, j: entry(dM[k], i, j)  # ∂M_ij/∂q_k
+    rows = []
+    for i in range(n):
+        rows.append(
+            [
+                0.5 * sum((e(k, i, j) + e(j, i, k) - e(i, j, k)) * qd[k] for k in range(n))
+                for j in range(n)
+            ]
+        )
+    return mat_like(q, rows)
+
+
+def _gradient_joints(potential):
+    """∇U(q) in either form: ``jax.grad`` for an (n,) q, one JVP per joint for ``Joints``."""
+    grad = jax.grad(potential, argnums=1)
+
+    def gravity(p, q):
+        if J.is_joints(q):
+            q = J.Joints(jnp.asarray(v) for v in q)
+            return J.Joints(
+                jax.jvp(lambda x: potential(p, x), (q,), (_unit(q, k),))[1] for k in range(len(q))
+            )
+        return grad(p, q)
+
+    return gravity
 
 
 def lagrangian_plant(
@@ -287,17 +329,22 @@ def lagrangian_plant(
     default_params: Callable[[], Params],
     forward_kinematics: Callable | None = None,
     inverse_kinematics: Callable | None = None,
+    per_joint: bool = False,
 ) -> Plant:
-    """A plant from a user's M(q) and potential energy U(q): C by Christoffel symbols, G = ∇U."""
+    """A plant from a user's M(q) and potential energy U(q): C by Christoffel symbols, G = ∇U.
+
+    per_joint: M, U, friction and kinematics also take ``Joints`` (written with
+    ``joints.like`` / ``mat_like``); then the fused kernel can run the plant too."""
     return Plant(
         name=name,
         joint_names=joint_names,
         joint_units=joint_units,
         mass_matrix=mass_matrix,
         coriolis=christoffel_coriolis(mass_matrix),
-        gravity=jax.grad(potential, argnums=1),
+        gravity=_gradient_joints(potential),
         friction=friction,
         default_params=default_params,
         forward_kinematics=forward_kinematics,
         inverse_kinematics=inverse_kinematics,
+        per_joint=per_joint,
     )

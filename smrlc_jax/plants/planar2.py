@@ -135,4 +135,6 @@ bias = with_derivatives_of(matrix_bias(coriolis, gravity), bias_closed_form)
 PLANAR2 = Plant(
     name="planar2", coriolis=coriolis, gravity=gravity, bias_fn=bias, per_joint=True, **_COMMON
 )
-PLANAR2_LAGRANGIAN = lagrangian_plant(name="planar2_lagrangian", potential=potential, **_COMMON)
+PLANAR2_LAGRANGIAN = lagrangian_plant(
+    name="planar2_lagrangian", potential=potential, per_joint=True, **_COMMON
+)

@@ -133,5 +133,7 @@ RTZ = Plant(
 )
 """The R-θ-Z robot in closed form."""
 
-RTZ_LAGRANGIAN = lagrangian_plant(name="rtz_lagrangian", potential=potential, **_COMMON)
+RTZ_LAGRANGIAN = lagrangian_plant(
+    name="rtz_lagrangian", potential=potential, per_joint=True, **_COMMON
+)
 """The same robot with C and G derived from M(q) and U(q) by autodiff (tested equal to ``RTZ``)."""
