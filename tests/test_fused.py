@@ -410,3 +410,36 @@ def test_triton_lowering_lagrangian(base):
         exp, opt, base.gains, _params(base, 200), base.nominal_params, None, None, None
     ).lower(lowering_platforms=("cuda",))
     assert "triton" in lowered.as_text()
+
+
+@pytest.mark.slow
+def test_every_disturbance_float32_within_the_float32_spread():
+    """Float32 with every disturbance but quantisation: the kernel's distance from the float64
+    XLA run is at most 1.5× (plus 10⁻³) XLA float32's own, metric by metric (the sgn law's
+    chattering amplifies float32 rounding alike in both)."""
+    cfg = small_config(experiment={"periods": 2})
+    plant = with_stribeck(cfg.experiment.plant)
+    n = plant.n_dof
+    base = cfg.plant_params
+    keys = jax.random.split(jax.random.key(5), BATCH)
+
+    def inputs():
+        params = StribeckParams(
+            base._replace(b=jnp.asarray(base.b) * jnp.linspace(0.6, 1.4, BATCH)[:, None]),
+            jnp.asarray(np.linspace(0.1, 0.5, BATCH)[:, None] * np.ones(n)),
+            jnp.full((n,), 0.02),
+        )
+        nominal = StribeckParams(base, jnp.zeros(n), jnp.ones(n))
+        return params, nominal, _all_disturbances(n, BATCH)._replace(quantization=None)
+
+    with jax.enable_x64(True):
+        exp64 = dataclasses.replace(cfg.experiment, dtype="float64", plant=plant)
+        ref = _vmap_all(exp64, cfg.gains, *inputs(), keys)
+    exp = dataclasses.replace(cfg.experiment, plant=plant)
+    xla32 = _vmap_all(exp, cfg.gains, *inputs(), keys)
+    fused32 = simulate_fused(exp, cfg.gains, *inputs(), keys, block_size=BLOCK)
+    for name in ref.metrics._fields:
+        r = np.asarray(getattr(ref.metrics, name), np.float64)
+        d_x = np.max(np.abs(np.asarray(getattr(xla32.metrics, name)) - r) / np.abs(r))
+        d_f = np.max(np.abs(np.asarray(getattr(fused32.metrics, name)) - r) / np.abs(r))
+        assert d_f <= 1.5 * d_x + 1e-3, (name, d_f, d_x)
