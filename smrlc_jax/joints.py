@@ -109,6 +109,15 @@ def like(ref, entries):
     return vec(list(entries))
 
 
+def tied(ref, x, y):
+    """x as an entry of a vector in the form of ``ref``: ``x + 0·y`` for an array ``ref`` (so the
+    entry carries y's shape and dependence, as ``vec`` of a constant entry needs), x itself for
+    ``Joints`` (where the product would be a wasted multiply-add in every substep)."""
+    if isinstance(ref, Joints):
+        return x
+    return x + 0.0 * y
+
+
 def split(x, n: int) -> Joints:
     """An (…, n) array as ``Joints`` of its n last-axis slices (a ``Joints`` as it is)."""
     if isinstance(x, Joints):

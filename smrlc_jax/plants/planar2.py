@@ -12,7 +12,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from smrlc_jax.joints import like
+from smrlc_jax.joints import like, tied
 from smrlc_jax.plants.base import (
     Plant,
     lagrangian_plant,
@@ -58,7 +58,7 @@ def mass_matrix(p: Planar2Params, q):
     c2 = jnp.cos(q[1])
     m11 = p.m1 * lc1**2 + I1 + p.m2 * (p.l1**2 + lc2**2 + 2 * p.l1 * lc2 * c2) + I2
     m12 = p.m2 * (lc2**2 + p.l1 * lc2 * c2) + I2
-    m22 = p.m2 * lc2**2 + I2 + 0.0 * c2
+    m22 = tied(q, p.m2 * lc2**2 + I2, c2)
     return mat_like(q, [[m11, m12], [m12, m22]])
 
 

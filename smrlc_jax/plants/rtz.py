@@ -14,7 +14,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from smrlc_jax.joints import like
+from smrlc_jax.joints import is_joints, like, tied
 from smrlc_jax.plants.base import (
     Plant,
     diag_like,
@@ -59,7 +59,7 @@ def mass_diagonal(p: RTZParams, q):
     """diag M(q) = (I1 + I2 + (M3+M4)R², M3+M4, M4 + m_z) (kg m², kg, kg); shape (3,)."""
     m34 = p.M3 + p.M4
     R = q[1]
-    return like(q, [p.I1 + p.I2 + m34 * R**2, m34 + 0.0 * R, p.M4 + p.m_z_extra + 0.0 * R])
+    return like(q, [p.I1 + p.I2 + m34 * R**2, tied(q, m34, R), tied(q, p.M4 + p.m_z_extra, R)])
 
 
 def mass_matrix(p: RTZParams, q):
@@ -72,13 +72,13 @@ def coriolis(p: RTZParams, q, qd):
     m34 = p.M3 + p.M4
     R = q[1]
     th_d, R_d = qd[0], qd[1]
-    z = 0.0 * R
+    z = 0 if is_joints(q) else 0.0 * R  # in an array, the row of zeros carries R's shape
     return mat_like(q, [[m34 * R * R_d, m34 * R * th_d, 0], [-m34 * R * th_d, 0, 0], [z, 0, 0]])
 
 
 def gravity(p: RTZParams, q):
     """G = [0, 0, M4 g] (N·m, N, N)."""
-    return like(q, [0, 0, p.M4 * p.g + 0.0 * q[0]])
+    return like(q, [0, 0, tied(q, p.M4 * p.g, q[0])])
 
 
 def bias_closed_form(p: RTZParams, q, qd):
@@ -86,7 +86,7 @@ def bias_closed_form(p: RTZParams, q, qd):
     ``coriolis`` times q̇ plus ``gravity`` in exact arithmetic, without the 3 × 3 matrix."""
     m34R = (p.M3 + p.M4) * q[1]
     th_d, R_d = qd[0], qd[1]
-    return like(q, [2.0 * (m34R * R_d) * th_d, -((m34R * th_d) * th_d), p.M4 * p.g + 0.0 * m34R])
+    return like(q, [2.0 * (m34R * R_d) * th_d, -((m34R * th_d) * th_d), tied(q, p.M4 * p.g, m34R)])
 
 
 bias = with_derivatives_of(matrix_bias(coriolis, gravity), bias_closed_form)
