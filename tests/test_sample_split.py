@@ -120,8 +120,14 @@ def test_loss_reads_only_what_the_loss_uses():
 
 @pytest.mark.parametrize(
     "sim",
-    [tune.SimLoss(), tune.SimLoss(error="ee_max", reduce="cvar", alpha=0.25, torque_rms=0.05)],
-    ids=["mean-rms", "cvar-ee-torque"],
+    [
+        # the plain mean: also split over two real devices (slow suite) and in evaluate's check
+        pytest.param(tune.SimLoss(), marks=pytest.mark.slow, id="mean-rms"),
+        pytest.param(
+            tune.SimLoss(error="ee_max", reduce="cvar", alpha=0.25, torque_rms=0.05),
+            id="cvar-ee-torque",
+        ),
+    ],
 )
 def test_split_value_and_grad_equal_one_device(sim):
     """16 samples as two shares of 8 (on the one CPU twice) against one device: the loss and
