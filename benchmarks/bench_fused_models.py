@@ -81,6 +81,7 @@ def main(argv=None) -> int:
     ap.add_argument("--periods", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--variants", default=None, help="comma-separated names (default: all)")
+    ap.add_argument("--inner", default="unrolled,loop", help="unrolled, loop or both (comma)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     import dataclasses
@@ -101,19 +102,29 @@ def main(argv=None) -> int:
             continue
         plant, params, dist, keys = _inputs(cfg, args.batch, models)
         exp = dataclasses.replace(cfg.experiment, plant=plant)
-        fn = jax.jit(lambda p, d, k, exp=exp: simulate_fused(exp, cfg.gains, p, None, d, k).metrics)
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(params, dist, keys))
-        compile_s = time.perf_counter() - t0
-        best = float("inf")
-        for _ in range(args.repeats):
+        for inner in args.inner.split(","):
+            unroll = inner == "unrolled"
+
+            def run(p, d, k, exp=exp, unroll=unroll):
+                return simulate_fused(exp, cfg.gains, p, None, d, k, unroll_inner=unroll).metrics
+
+            fn = jax.jit(run)
             t0 = time.perf_counter()
             jax.block_until_ready(fn(params, dist, keys))
-            best = min(best, time.perf_counter() - t0)
-        steps = args.batch * exp.periods * exp.steps_per_period
-        rate = steps / best
-        out["variants"][name] = {"rollout_steps_per_s": rate, "run_s": best, "compile_s": compile_s}
-        _log(f"{name}: {rate:.3g} rollout-steps/s, first call (compile) {compile_s:.1f} s")
+            compile_s = time.perf_counter() - t0
+            best = float("inf")
+            for _ in range(args.repeats):
+                t0 = time.perf_counter()
+                jax.block_until_ready(fn(params, dist, keys))
+                best = min(best, time.perf_counter() - t0)
+            rate = args.batch * exp.periods * exp.steps_per_period / best
+            key = f"{name}/{inner}"
+            out["variants"][key] = {
+                "rollout_steps_per_s": rate,
+                "run_s": best,
+                "compile_s": compile_s,
+            }
+            _log(f"{key}: {rate:.3g} rollout-steps/s, first call (compile) {compile_s:.1f} s")
     print(json.dumps(out) if args.json else "done")
     return 0
 

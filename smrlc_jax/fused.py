@@ -55,6 +55,9 @@ class FusedOptions(NamedTuple):
     num_warps: int | None = None  # None: block_size // 32, between 1 and 8
     interpret: bool = False
     band_unroll: int = 0  # bands of at most this many coefficients are written out, else a loop
+    # the a − 1 steps between learning instants written out (True) or as a loop (False: a
+    # fifth of the code at a = 5, for kernels whose models make the step long)
+    unroll_inner: bool = True
     debug: bool = False  # pallas_call(debug=True): print the kernel jaxpr and the Triton IR
 
 
@@ -350,15 +353,22 @@ def _kernel_fn(exp, tabs: _Tables, opt: FusedOptions, dtype, structure, slots, h
             def block(jb, carry):
                 start = start_ref[jb]
 
+                def one(k, c, acc, learn):
+                    x = inputs(k, t_off, k_base + k.astype(jnp.uint32))
+                    c, acc, _, _ = step(lp, c, acc, x, learn)
+                    return c, acc
+
                 def lstep(r, carry):
                     c, acc = carry
                     k0_ = (jb * R + r) * a
-                    for i in range(a):
-                        k = k0_ + i
-                        x = inputs(k, t_off, k_base + k.astype(jnp.uint32))
-                        learn = learner(start, r) if (learn_on and i == 0) else None
-                        c, acc, _, _ = step(lp, c, acc, x, learn)
-                    return c, acc
+                    c, acc = one(k0_, c, acc, learner(start, r) if learn_on else None)
+                    if opt.unroll_inner or a == 1:
+                        for i in range(1, a):
+                            c, acc = one(k0_ + i, c, acc, None)
+                        return c, acc
+                    return jax.lax.fori_loop(
+                        i32(1), i32(a), lambda i, ca: one(k0_ + i, *ca, None), (c, acc)
+                    )
 
                 carry = jax.lax.fori_loop(i32(0), i32(R), lstep, carry)
                 if learn_on and law.leakage > 0 and M > Bw:
@@ -557,6 +567,7 @@ def simulate_fused(
     num_warps: int | None = None,
     interpret: bool | None = None,
     band_unroll: int = 0,
+    unroll_inner: bool = True,
 ) -> SimResult:
     """A batch of closed-loop runs in one fused kernel; the results of ``jax.vmap(simulate)``.
 
@@ -570,7 +581,8 @@ def simulate_fused(
     block_size: rollouts per program (a power of two; B is padded up to a multiple of it);
     num_warps: Triton warps per program (None: block_size // 32, in [1, 8]); interpret: None
     picks interpret mode off a GPU; band_unroll: learning bands of at most this many
-    coefficients are written out rather than looped over (more code, longer Triton compiles).
+    coefficients are written out rather than looped over (more code, longer Triton compiles);
+    unroll_inner: the steps between learning instants written out (default) or looped over.
     Raises ``ValueError`` (before any compute) for what ``check_supported`` rejects.
     """
     exp.validate()
@@ -582,6 +594,7 @@ def simulate_fused(
         num_warps=num_warps,
         interpret=bool(interpret),
         band_unroll=band_unroll,
+        unroll_inner=unroll_inner,
     )
     return _forward_only(
         exp, opt, gains, plant_params, nominal_params, disturbance, key, init_coeffs

@@ -443,3 +443,30 @@ def test_every_disturbance_float32_within_the_float32_spread():
         d_x = np.max(np.abs(np.asarray(getattr(xla32.metrics, name)) - r) / np.abs(r))
         d_f = np.max(np.abs(np.asarray(getattr(fused32.metrics, name)) - r) / np.abs(r))
         assert d_f <= 1.5 * d_x + 1e-3, (name, d_f, d_x)
+
+
+def test_inner_steps_as_a_loop_float64(base, ref64):
+    """``unroll_inner=False`` (the steps between learning instants as a loop in the kernel)
+    computes the same runs."""
+    with jax.enable_x64(True):
+        exp = dataclasses.replace(base.experiment, dtype="float64")
+        res = simulate_fused(
+            exp,
+            base.gains,
+            _params(base),
+            base.nominal_params,
+            block_size=BLOCK,
+            unroll_inner=False,
+        )
+        _assert_close(res, ref64, FUSED_F64_RTOL)
+
+
+@pytest.mark.skipif(not _cross_lowering_available(), reason="needs a GPU or jaxlib ≤ 0.10.2")
+def test_triton_lowering_inner_loop(base):
+    from smrlc_jax import fused
+
+    opt = fused.FusedOptions(block_size=128, interpret=False, unroll_inner=False)
+    lowered = fused._simulate_fused.trace(
+        base.experiment, opt, base.gains, _params(base, 200), base.nominal_params, None, None, None
+    ).lower(lowering_platforms=("cuda",))
+    assert "triton" in lowered.as_text()
