@@ -55,9 +55,10 @@ class FusedOptions(NamedTuple):
     num_warps: int | None = None  # None: block_size // 32, between 1 and 8
     interpret: bool = False
     band_unroll: int = 0  # bands of at most this many coefficients are written out, else a loop
-    # the a − 1 steps between learning instants written out (True) or as a loop (False: a
-    # fifth of the code at a = 5, for kernels whose models make the step long)
-    unroll_inner: bool = True
+    # the a − 1 steps between learning instants as a loop (False, the default: a fifth of the
+    # code at a = 5 and 1.08-1.18× faster on an H200 for every model, benchmarks/RESULTS.md)
+    # or written out (True)
+    unroll_inner: bool = False
     debug: bool = False  # pallas_call(debug=True): print the kernel jaxpr and the Triton IR
 
 
@@ -567,7 +568,7 @@ def simulate_fused(
     num_warps: int | None = None,
     interpret: bool | None = None,
     band_unroll: int = 0,
-    unroll_inner: bool = True,
+    unroll_inner: bool = False,
 ) -> SimResult:
     """A batch of closed-loop runs in one fused kernel; the results of ``jax.vmap(simulate)``.
 
@@ -582,7 +583,7 @@ def simulate_fused(
     num_warps: Triton warps per program (None: block_size // 32, in [1, 8]); interpret: None
     picks interpret mode off a GPU; band_unroll: learning bands of at most this many
     coefficients are written out rather than looped over (more code, longer Triton compiles);
-    unroll_inner: the steps between learning instants written out (default) or looped over.
+    unroll_inner: the steps between learning instants written out, or looped over (default).
     Raises ``ValueError`` (before any compute) for what ``check_supported`` rejects.
     """
     exp.validate()

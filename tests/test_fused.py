@@ -445,9 +445,9 @@ def test_every_disturbance_float32_within_the_float32_spread():
         assert d_f <= 1.5 * d_x + 1e-3, (name, d_f, d_x)
 
 
-def test_inner_steps_as_a_loop_float64(base, ref64):
-    """``unroll_inner=False`` (the steps between learning instants as a loop in the kernel)
-    computes the same runs."""
+def test_inner_steps_written_out_float64(base, ref64):
+    """``unroll_inner=True`` (the steps between learning instants written out; the default is a
+    loop) computes the same runs."""
     with jax.enable_x64(True):
         exp = dataclasses.replace(base.experiment, dtype="float64")
         res = simulate_fused(
@@ -462,10 +462,10 @@ def test_inner_steps_as_a_loop_float64(base, ref64):
 
 
 @pytest.mark.skipif(not _cross_lowering_available(), reason="needs a GPU or jaxlib ≤ 0.10.2")
-def test_triton_lowering_inner_loop(base):
+def test_triton_lowering_inner_steps_written_out(base):
     from smrlc_jax import fused
 
-    opt = fused.FusedOptions(block_size=128, interpret=False, unroll_inner=False)
+    opt = fused.FusedOptions(block_size=128, interpret=False, unroll_inner=True)
     lowered = fused._simulate_fused.trace(
         base.experiment, opt, base.gains, _params(base, 200), base.nominal_params, None, None, None
     ).lower(lowering_platforms=("cuda",))
