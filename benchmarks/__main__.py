@@ -52,10 +52,14 @@ def bench_jax(cfg, exp, batch, repeats=2, devices=None):
     """smrlc_jax, vmapped over a batch of friction scales; with ``devices``, the batch split over
     them (a 1-D mesh; XLA partitions the vmap, the samples never meet, so no communication)."""
     scales = jnp.linspace(0.5, 1.5, batch)
-    params = jax.vmap(lambda s: cfg.plant_params._replace(b=cfg.plant_params.b * s, Fc=cfg.plant_params.Fc * s))(scales)
+    params = jax.vmap(
+        lambda s: cfg.plant_params._replace(b=cfg.plant_params.b * s, Fc=cfg.plant_params.Fc * s)
+    )(scales)
     if devices is not None:
         mesh = jax.sharding.Mesh(np.array(devices), ("samples",))
-        params = jax.device_put(params, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("samples")))
+        params = jax.device_put(
+            params, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("samples"))
+        )
 
     @jax.jit
     def run(p):
@@ -69,19 +73,34 @@ def bench_jax(cfg, exp, batch, repeats=2, devices=None):
 
 def _np_inputs(cfg, exp):
     ref = reference(exp.path, exp.plant, exp.dt)
-    tables = npref.learning_tables("nodal", exp.T, exp.dt, exp.a, exp.learning.N, exp.learning.kernel_slope)
+    tables = npref.learning_tables(
+        "nodal", exp.T, exp.dt, exp.a, exp.learning.N, exp.learning.kernel_slope
+    )
     gains = {k: np.asarray(v) for k, v in cfg.gains._asdict().items()}
-    kw = dict(controller="smrlc", law_tables=tables, periods=exp.periods, dt=exp.dt, a=exp.a, substeps=exp.substeps)
+    kw = dict(
+        controller="smrlc",
+        law_tables=tables,
+        periods=exp.periods,
+        dt=exp.dt,
+        a=exp.a,
+        substeps=exp.substeps,
+    )
     return ref, gains, kw
 
 
 def bench_numpy_loop(cfg, exp):
     ref, gains, kw = _np_inputs(cfg, exp)
     t0 = time.perf_counter()
-    out = npref.simulate_loop(ref.q, ref.qd, ref.qdd, _np(cfg.plant_params), _np(cfg.nominal_params), gains, **kw)
+    out = npref.simulate_loop(
+        ref.q, ref.qd, ref.qdd, _np(cfg.plant_params), _np(cfg.nominal_params), gains, **kw
+    )
     wall = time.perf_counter() - t0
-    return {"rollout_steps_per_s": exp.periods * exp.steps_per_period / wall, "compile_s": 0.0, "run_s": wall,
-            "ee_last_mm": float(out["ee_max_error_mm"][-1])}
+    return {
+        "rollout_steps_per_s": exp.periods * exp.steps_per_period / wall,
+        "compile_s": 0.0,
+        "run_s": wall,
+        "ee_last_mm": float(out["ee_max_error_mm"][-1]),
+    }
 
 
 def bench_numpy_vectorised(cfg, exp, batch):
@@ -92,8 +111,12 @@ def bench_numpy_vectorised(cfg, exp, batch):
     t0 = time.perf_counter()
     out = npref.simulate_vectorised(ref.q, ref.qd, ref.qdd, p, _np(cfg.nominal_params), gains, **kw)
     wall = time.perf_counter() - t0
-    return {"rollout_steps_per_s": batch * exp.periods * exp.steps_per_period / wall, "compile_s": 0.0,
-            "run_s": wall, "ee_last_mm": float(out["ee_max_error_mm"][0, -1])}
+    return {
+        "rollout_steps_per_s": batch * exp.periods * exp.steps_per_period / wall,
+        "compile_s": 0.0,
+        "run_s": wall,
+        "ee_last_mm": float(out["ee_max_error_mm"][0, -1]),
+    }
 
 
 def bench_python_control(cfg, exp, horizon_s, reaching="boundary"):
@@ -104,7 +127,11 @@ def bench_python_control(cfg, exp, horizon_s, reaching="boundary"):
         return None
     from smrlc_jax.plants import RTZ
 
-    p, nom, g = _np(cfg.plant_params), _np(cfg.nominal_params), {k: np.asarray(v) for k, v in cfg.gains._asdict().items()}
+    p, nom, g = (
+        _np(cfg.plant_params),
+        _np(cfg.nominal_params),
+        {k: np.asarray(v) for k, v in cfg.gains._asdict().items()},
+    )
     path = exp.path
     qf = lambda t: np.asarray(RTZ.inverse_kinematics(path.position(jnp.asarray(t))))
     ref = reference(path, exp.plant, exp.dt)
@@ -114,11 +141,19 @@ def bench_python_control(cfg, exp, horizon_s, reaching="boundary"):
         return ref.q[k], ref.qd[k], ref.qdd[k]
 
     def M(par, q):
-        return np.array([par["I1"] + par["I2"] + (par["M3"] + par["M4"]) * q[1] ** 2, par["M3"] + par["M4"], par["M4"] + par["m_z_extra"]])
+        return np.array(
+            [
+                par["I1"] + par["I2"] + (par["M3"] + par["M4"]) * q[1] ** 2,
+                par["M3"] + par["M4"],
+                par["M4"] + par["m_z_extra"],
+            ]
+        )
 
     def bias(par, q, qd):
         m34 = par["M3"] + par["M4"]
-        return np.array([2 * m34 * q[1] * qd[1] * qd[0], -m34 * q[1] * qd[0] ** 2, par["M4"] * par["g"]])
+        return np.array(
+            [2 * m34 * q[1] * qd[1] * qd[0], -m34 * q[1] * qd[0] ** 2, par["M4"] * par["g"]]
+        )
 
     fr = lambda par, qd: par["b"] * qd + par["Fc"] * np.tanh(qd / par["v_s"])
 
@@ -128,7 +163,11 @@ def bench_python_control(cfg, exp, horizon_s, reaching="boundary"):
         e, ed = q - q_d, qd - qd_d
         s = ed + g["Lambda"] * e + g["Gamma"] * xi
         sw = np.sign(s) if reaching == "sign" else s / (np.abs(s) + g["delta"])
-        tau = M(nom, q) * (-g["Q"] * sw - g["K"] * s - g["Lambda"] * ed - g["Gamma"] * e + qdd_d) + bias(nom, q, qd) + fr(nom, qd)
+        tau = (
+            M(nom, q) * (-g["Q"] * sw - g["K"] * s - g["Lambda"] * ed - g["Gamma"] * e + qdd_d)
+            + bias(nom, q, qd)
+            + fr(nom, qd)
+        )
         qdd = (tau - bias(p, q, qd) - fr(p, qd)) / M(p, q)
         return np.concatenate([qd, qdd, e])
 
@@ -139,7 +178,12 @@ def bench_python_control(cfg, exp, horizon_s, reaching="boundary"):
     t0 = time.perf_counter()
     ct.input_output_response(sys_, t, 0, x0)
     wall = time.perf_counter() - t0
-    return {"rollout_steps_per_s": len(t) / wall, "compile_s": 0.0, "run_s": wall, "reaching": reaching}
+    return {
+        "rollout_steps_per_s": len(t) / wall,
+        "compile_s": 0.0,
+        "run_s": wall,
+        "reaching": reaching,
+    }
 
 
 def check_agreement(rtol=1e-9):
@@ -149,7 +193,9 @@ def check_agreement(rtol=1e-9):
         res = jax.jit(lambda p: simulate(exp, cfg.gains, p, cfg.nominal_params))(cfg.plant_params)
         jx = np.asarray(res.metrics.rms_error)
     ref, gains, kw = _np_inputs(cfg, exp)
-    lp = npref.simulate_loop(ref.q, ref.qd, ref.qdd, _np(cfg.plant_params), _np(cfg.nominal_params), gains, **kw)
+    lp = npref.simulate_loop(
+        ref.q, ref.qd, ref.qdd, _np(cfg.plant_params), _np(cfg.nominal_params), gains, **kw
+    )
     p = _np(cfg.plant_params)
     p["b"], p["Fc"] = np.stack([p["b"]] * 2), np.stack([p["Fc"]] * 2)
     vec = npref.simulate_vectorised(ref.q, ref.qd, ref.qdd, p, _np(cfg.nominal_params), gains, **kw)
@@ -163,8 +209,21 @@ def check_agreement(rtol=1e-9):
 def bench_jax_cores(batch, periods, loop, unroll, cores):
     """``bench_jax`` with the CPU as ``cores`` devices and the batch split over them, in a child
     process (the CPU is split before JAX starts; the parent keeps one device)."""
-    cmd = [sys.executable, "-m", "benchmarks", "--child-cores", str(cores), "--batches", str(batch),
-           "--periods", str(periods), "--loop", loop, "--unroll", str(unroll)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "benchmarks",
+        "--child-cores",
+        str(cores),
+        "--batches",
+        str(batch),
+        "--periods",
+        str(periods),
+        "--loop",
+        loop,
+        "--unroll",
+        str(unroll),
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     if proc.returncode != 0:
         _log(f"cores child failed: {proc.stderr[-2000:]}")
@@ -174,8 +233,12 @@ def bench_jax_cores(batch, periods, loop, unroll, cores):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m benchmarks")
-    ap.add_argument("--quick", action="store_true", help="small run, under a minute on a 2-core CPU")
-    ap.add_argument("--json", action="store_true", help="print one JSON object on stdout (logs on stderr)")
+    ap.add_argument(
+        "--quick", action="store_true", help="small run, under a minute on a 2-core CPU"
+    )
+    ap.add_argument(
+        "--json", action="store_true", help="print one JSON object on stdout (logs on stderr)"
+    )
     ap.add_argument("--batches", default=None, help="comma-separated jax batch sizes")
     ap.add_argument("--periods", type=int, default=None)
     ap.add_argument("--loop", default="auto", choices=["auto", "rolled", "unrolled"])
@@ -194,8 +257,14 @@ def main(argv=None):
         return 0
     backend = jax.default_backend()
     dev = jax.devices()[0]
-    out = {"date": time.strftime("%Y-%m-%d"), "jax": jax.__version__, "backend": backend,
-           "device": getattr(dev, "device_kind", str(dev)), "dtype": "float32", "methods": {}}
+    out = {
+        "date": time.strftime("%Y-%m-%d"),
+        "jax": jax.__version__,
+        "backend": backend,
+        "device": getattr(dev, "device_kind", str(dev)),
+        "dtype": "float32",
+        "methods": {},
+    }
     _log(f"device {out['device']} ({backend}), jax {jax.__version__}")
     out["agreement"] = check_agreement(args.rtol)
     _log(f"agreement: {out['agreement']}")
@@ -211,19 +280,31 @@ def main(argv=None):
     if backend == "cpu" and not args.skip_baselines:
         m["numpy_loop/1"] = bench_numpy_loop(*_setup(1 if quick else periods))
         _log(f"numpy loop: {m['numpy_loop/1']['rollout_steps_per_s']:.3g}")
-        for b in ([64] if quick else [64, 1024]):
-            m[f"numpy_vectorised/{b}"] = bench_numpy_vectorised(*_setup(1), b) if quick else bench_numpy_vectorised(cfg, exp, b)
+        for b in [64] if quick else [64, 1024]:
+            m[f"numpy_vectorised/{b}"] = (
+                bench_numpy_vectorised(*_setup(1), b)
+                if quick
+                else bench_numpy_vectorised(cfg, exp, b)
+            )
             _log(f"numpy vectorised {b}: {m[f'numpy_vectorised/{b}']['rollout_steps_per_s']:.3g}")
-        for reach in (["boundary"] if quick else ["boundary", "sign"]):
-            r = bench_python_control(cfg, exp, 0.5 if quick else (2.0 if reach == "boundary" else 0.2), reach)
+        for reach in ["boundary"] if quick else ["boundary", "sign"]:
+            r = bench_python_control(
+                cfg, exp, 0.5 if quick else (2.0 if reach == "boundary" else 0.2), reach
+            )
             if r is not None:
                 m[f"python_control_smc_{reach}/1"] = r
                 _log(f"python-control ({reach}): {r['rollout_steps_per_s']:.3g}")
-    default_batches = [1, 1024] if quick else ([1, 64, 1024, 4096] if backend == "cpu" else [1024, 16384, 65536, 262144])
+    default_batches = (
+        [1, 1024]
+        if quick
+        else ([1, 64, 1024, 4096] if backend == "cpu" else [1024, 16384, 65536, 262144])
+    )
     batches = [int(b) for b in args.batches.split(",")] if args.batches else default_batches
     for b in batches:
         m[f"smrlc_jax/{b}"] = bench_jax(cfg, exp, b)
-        _log(f"smrlc_jax batch {b}: {m[f'smrlc_jax/{b}']['rollout_steps_per_s']:.3g} steps/s, compile {m[f'smrlc_jax/{b}']['compile_s']:.1f} s")
+        _log(
+            f"smrlc_jax batch {b}: {m[f'smrlc_jax/{b}']['rollout_steps_per_s']:.3g} steps/s, compile {m[f'smrlc_jax/{b}']['compile_s']:.1f} s"
+        )
     cores = cpu_cores()
     if backend == "cpu" and cores > 1 and not args.no_cores:
         for b in [x for x in batches if x >= 64 * cores][-2:]:
@@ -232,7 +313,9 @@ def main(argv=None):
                 one = m[f"smrlc_jax/{b}"]["ee_last_mm"]  # the same first sample, one device
                 r["ee_last_rel_to_one_device"] = abs(r["ee_last_mm"] - one) / abs(one)
                 m[f"smrlc_jax_{cores}cpu/{b}"] = r
-                _log(f"smrlc_jax batch {b} over {cores} CPU devices: {r['rollout_steps_per_s']:.3g} steps/s")
+                _log(
+                    f"smrlc_jax batch {b} over {cores} CPU devices: {r['rollout_steps_per_s']:.3g} steps/s"
+                )
     if args.scale:
         bs = batches[-1]
         for N in (25, 100, 400):
@@ -243,7 +326,9 @@ def main(argv=None):
         print(json.dumps(out))
     else:
         for k, v in m.items():
-            print(f"{k:36s} {v['rollout_steps_per_s']:10.3g} rollout-steps/s   compile {v['compile_s']:6.1f} s")
+            print(
+                f"{k:36s} {v['rollout_steps_per_s']:10.3g} rollout-steps/s   compile {v['compile_s']:6.1f} s"
+            )
     return 0
 
 

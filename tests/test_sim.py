@@ -98,7 +98,9 @@ def test_jit_equals_no_jit():
     with jax.disable_jit():
         r2 = simulate(tiny.experiment, tiny.gains, tiny.plant_params, tiny.nominal_params)
     # float32: XLA fuses the compiled loop differently (FMA); allow 4 ulps of θ ≈ 1.3 rad
-    np.testing.assert_allclose(r1.metrics.max_abs_error, r2.metrics.max_abs_error, rtol=1e-5, atol=5e-7)
+    np.testing.assert_allclose(
+        r1.metrics.max_abs_error, r2.metrics.max_abs_error, rtol=1e-5, atol=5e-7
+    )
 
 
 def test_vmap_equals_loop(small):
