@@ -9,8 +9,8 @@ import pytest
 
 from smrlc_jax import backend, montecarlo
 from smrlc_jax.disturbance import spec_from_dict
-from smrlc_jax.plants import PLANTS
 from tests.conftest import small_config
+from tests.test_fused import _user_plant
 
 TINY = dict(experiment={"periods": 1}, trajectory={"T": 1.0, "v_max": 0.9})
 MC = {
@@ -41,10 +41,10 @@ def test_choice_and_its_errors(tiny):
         assert auto.backend == "fused"
     else:
         assert auto.backend == "xla" and "no GPU" in auto.reason
-    lagr = dataclasses.replace(exp, plant=PLANTS["rtz_lagrangian"])
-    with pytest.raises(ValueError, match=r"backend = 'fused'.*rtz_lagrangian.*Use backend = 'xla'"):
-        backend.choose(lagr, backend="fused")
-    fell = backend.choose(lagr, backend="auto")
+    user = dataclasses.replace(exp, plant=_user_plant())  # an M(q) not written per joint
+    with pytest.raises(ValueError, match=r"backend = 'fused'.*user_rtz.*Use backend = 'xla'"):
+        backend.choose(user, backend="fused")
+    fell = backend.choose(user, backend="auto")
     assert fell.backend == "xla" and fell.reason.startswith("fell back")
     with pytest.raises(ValueError, match="allowed"):
         backend.choose(exp, backend="gpu")
