@@ -560,6 +560,10 @@ def simulated_loss(spec: SimLoss, obs: Observation):
         over = jnp.maximum(peak / jnp.asarray(spec.torque_limit, dtype) - 1.0, 0.0)
         t = spec.saturation * jnp.sum(over**2, axis=-1)
         total, aux["saturation"] = total + t, jnp.mean(t)
+    # A diverged sample scores +inf, never a number: its metrics are NaN, which the safe norm
+    # above would turn into 0 (a perfect score). The loss of a batch with one is then +inf, and
+    # the optimiser's NaN guard backs off from such gains.
+    total = jnp.where(obs.diverged, jnp.inf, total)
     value = jnp.mean(total) if spec.reduce == "mean" else cvar(total, spec.alpha)
     aux["worst"] = jnp.max(total)
     aux["diverged"] = jnp.sum(obs.diverged)

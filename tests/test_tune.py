@@ -462,3 +462,32 @@ def test_batches_are_the_samples_of_montecarlo_run_batch():
         exp, cfg.gains, cfg.plant_params, cfg.nominal_params, spec, n_samples=5, seed=5
     )
     np.testing.assert_allclose(obs.metrics.rms_error, ref.metrics.rms_error[2:], rtol=1e-5)
+
+
+def test_a_diverged_sample_scores_infinity_not_zero():
+    """A diverged run's NaN metrics must not read as a perfect score: the batch loss is +inf
+    (mean and CVaR alike), so evaluations say so and the NaN guard backs off."""
+    import jax.numpy as jnp
+
+    from smrlc_jax.sim import Metrics
+
+    P, n = 2, 3
+    ok = np.full((P, n), 1e-3)
+    bad = np.full((P, n), np.nan)
+    m = Metrics(
+        max_abs_error=jnp.asarray([ok, bad]),
+        rms_error=jnp.asarray([ok, bad]),
+        rms_s=jnp.asarray([ok, bad]),
+        max_abs_torque=jnp.asarray([ok, bad]),
+        ee_max_error=jnp.asarray([ok[:, 0], bad[:, 0]]),
+    )
+    obs = tune.Observation(m, jnp.asarray([False, True]), None, None)
+    for reduce in ("mean", "cvar"):
+        value, aux = tune.simulated_loss(tune.SimLoss(reduce=reduce), obs)
+        assert np.isinf(float(value)) and float(value) > 0, reduce
+        assert int(aux["diverged"]) == 1
+    healthy = tune.Observation(
+        jax.tree_util.tree_map(lambda x: x[:1], m), jnp.asarray([False]), None, None
+    )
+    value, _ = tune.simulated_loss(tune.SimLoss(), healthy)
+    assert np.isfinite(float(value)) and float(value) > 0
