@@ -100,6 +100,19 @@ def _one(exp, spec, gains, amplitudes, plant_params, nominal_params, key, index)
     return res.metrics, res.diverged
 
 
+def _over_devices(local, mesh, *args):
+    """``local(*args)`` on every device of ``mesh``, each with its share of the indices (the last
+    argument); every other argument replicated; outputs joined along the samples."""
+    rep = P()
+    return jax.shard_map(
+        local,
+        mesh=mesh,
+        in_specs=(rep,) * (len(args) - 1) + (P(AXIS),),
+        out_specs=P(AXIS),
+        check_vma=False,
+    )(*args)
+
+
 def _program(exp, mesh, group, spec, gains, amplitudes, plant_params, nominal_params, key, indices):
     def local(spec, gains, amplitudes, plant_params, nominal_params, key, indices):
         one = lambda i: _one(exp, spec, gains, amplitudes, plant_params, nominal_params, key, i)
@@ -112,14 +125,8 @@ def _program(exp, mesh, group, spec, gains, amplitudes, plant_params, nominal_pa
         out = jax.lax.map(body, groups)
         return jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), out)
 
-    rep = P()
-    return jax.shard_map(
-        local,
-        mesh=mesh,
-        in_specs=(rep, rep, rep, rep, rep, rep, P(AXIS)),
-        out_specs=P(AXIS),
-        check_vma=False,
-    )(spec, gains, amplitudes, plant_params, nominal_params, key, indices)
+    return _over_devices(local, mesh, spec, gains, amplitudes, plant_params, nominal_params, key,
+                         indices)  # fmt: skip
 
 
 def _program_fused(exp, mesh, group, spec, gains, amplitudes, plant_params, nominal_params, key,
@@ -140,14 +147,8 @@ def _program_fused(exp, mesh, group, spec, gains, amplitudes, plant_params, nomi
         res = simulate_fused(exp, gains, p, nm, d, keys)
         return res.metrics, res.diverged
 
-    rep = P()
-    return jax.shard_map(
-        local,
-        mesh=mesh,
-        in_specs=(rep, rep, rep, rep, rep, rep, P(AXIS)),
-        out_specs=P(AXIS),
-        check_vma=False,
-    )(spec, gains, amplitudes, plant_params, nominal_params, key, indices)
+    return _over_devices(local, mesh, spec, gains, amplitudes, plant_params, nominal_params, key,
+                         indices)  # fmt: skip
 
 
 _program_jit = ExperimentJit(_program, static_argnums=(0, 1, 2))
