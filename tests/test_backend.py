@@ -155,3 +155,23 @@ def test_sweep_bits_do_not_depend_on_device_count_or_chunk(tmp_path, be):
     for key, run in runs.items():
         for name, arr in ref.items():
             np.testing.assert_array_equal(run[name], arr, err_msg=f"{key} {name}")
+
+
+def test_simulate_batch_on_either_backend(tiny):
+    """The one entry point: a batch over a friction scale and per-run keys with torque noise,
+    the same runs on 'xla' and 'fused' (float32 spread), and the choice returned."""
+    import jax.numpy as jnp
+
+    from smrlc_jax.disturbance import Disturbance
+
+    p = tiny.plant_params
+    params = p._replace(b=jnp.asarray(p.b) * jnp.asarray([[0.8], [1.2]]))
+    dist = Disturbance(torque_noise_std=jnp.asarray([0.1, 1.0, 1.0]))
+    keys = jax.random.split(jax.random.key(2), 2)
+    args = (tiny.experiment, tiny.gains, params, tiny.nominal_params, dist, keys)
+    x, cx = backend.simulate_batch(*args, backend="xla")
+    f, cf = backend.simulate_batch(*args, backend="fused")
+    assert (cx.backend, cf.backend) == ("xla", "fused")
+    assert x.metrics.rms_error.shape == f.metrics.rms_error.shape == (2, 1, 3)
+    np.testing.assert_allclose(f.metrics.rms_error, x.metrics.rms_error, rtol=2e-2)
+    assert not np.allclose(x.metrics.rms_error[0], x.metrics.rms_error[1])  # the batch differs
