@@ -35,7 +35,7 @@ from jax.experimental import pallas as pl
 from smrlc_jax import joints as J
 from smrlc_jax import noise
 from smrlc_jax import trajectory as traj
-from smrlc_jax.backend import _DIST_RANKS
+from smrlc_jax.backend import _DIST_RANKS, batch_size
 from smrlc_jax.control.learning import tables as learning_tables
 from smrlc_jax.control.learning import update_coefficients
 from smrlc_jax.disturbance import NO_DISTURBANCE, Disturbance
@@ -172,13 +172,6 @@ def _ranks(exp: Experiment, gains, params, nominal, dist):
             )
     d = [_DIST_RANKS[f] for f, v in dist._asdict().items() if v is not None]
     return [1] * n_g, base, (base if nominal is not None else []), d
-
-
-def _batch_size(leaves, ranks) -> int:
-    sizes = {int(np.shape(x)[0]) for x, r in zip(leaves, ranks, strict=True) if np.ndim(x) == r + 1}
-    if len(sizes) > 1:
-        raise ValueError(f"batched inputs disagree on the batch size: {sorted(sizes)}")
-    return sizes.pop() if sizes else 1
 
 
 class _Slot(NamedTuple):
@@ -474,13 +467,11 @@ def _simulate_fused(exp, opt, gains, plant_params, nominal_params, disturbance, 
         counts.append(len(lv))
     ranks = r_g + r_p + r_n + (r_d if trees[3] is not None else [])
     has_key = dist.needs_key
-    key_ranks = []
     if has_key:
         if key is None:
             raise ValueError("this disturbance draws noise: pass key=jax.random.key(seed)")
         kw0, kw1 = noise.key_words(key)
-        key_ranks = [np.ndim(kw0)]
-    B = _batch_size(leaves + ([kw0] if has_key else []), ranks + [0] * len(key_ranks))
+    B = batch_size(exp, gains, plant_params, nominal_params, disturbance, key if has_key else None)
     par, shared, slots = _pack(leaves, ranks, B, dtype)
     harmonics = 0 if dist.periodic_cos is None else int(np.shape(dist.periodic_cos)[-2])
     tabs = _tables(exp, dtype, harmonics)
