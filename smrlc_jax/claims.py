@@ -568,7 +568,7 @@ def claims_markdown(
     lines = [
         f"# {title}",
         "",
-        f"{n} of {len(records)} claims pass. "
+        f"{n} of {len(records)} rows pass (the paper's 9 claims; claim 7 in two rows). "
         "Thresholds: `smrlc_jax/claims.py`; numbers in `claims.json`.",
         "",
         "| id | claim (paper) | criterion | measured | result |",

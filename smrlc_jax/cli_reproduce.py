@@ -420,7 +420,7 @@ def format_claims(records: list[dict]) -> str:
     for r in records:
         lines.append(f"{r['id']:<3} {_verdict(r):5} {r['claim']} — {r['summary']}")
     n = sum(r["passed"] for r in records)
-    lines.append(f"{n} of {len(records)} claims pass (n/e: not evaluable with this many periods)")
+    lines.append(f"{n} of {len(records)} rows pass: the paper's 9 claims, claim 7 in two (n/e: not evaluable with this many periods)")
     return "\n".join(lines)
 
 

@@ -133,7 +133,7 @@ def show_reproduce(summary: dict, path: Path, run: str | None) -> str:
         lines.append(format_claims(records))
     else:
         c = summary["claims"]
-        lines.append(f"{c['passed']} of {c['total']} claims pass ({claims_file.name} not found)")
+        lines.append(f"{c['passed']} of {c['total']} claim rows pass ({claims_file.name} not found)")
     for name, r in runs.items():
         lines.append(f"  {name:<24} {r.get('description', '')}: {_last_ee(r)}")
     lines.append("(--run TRAJECTORY/RUN prints one run's per-period table)")

@@ -239,7 +239,7 @@ def test_end_to_end_again_needs_force(reproduced, capsys):
     capsys.readouterr()
     assert cli.main(["reproduce", "--out", str(out), "--periods", str(E2E_PERIODS), "--force"]) == 0
     printed = capsys.readouterr().out
-    assert "claims pass" in printed and str(out) in printed
+    assert "rows pass" in printed and str(out) in printed
     for c in json.loads((out / "claims.json").read_text()):
         assert f"{c['id']:<3} " in printed
     assert not (out / "sensitivity.md").exists()
