@@ -10,6 +10,8 @@ _xla_flags.apply()  # before anything initialises a JAX backend: see smrlc_jax/x
 # The public names are imported on first use (PEP 562), so that ``import smrlc_jax`` (and the
 # ``smrlc`` command's argument parsing, ``--help`` and ``--version``) does not import JAX.
 _EXPORTS = {
+    "BACKENDS": "smrlc_jax.backend",
+    "simulate_batch": "smrlc_jax.backend",
     "Config": "smrlc_jax.config",
     "ConfigError": "smrlc_jax.validate",
     "load": "smrlc_jax.config",
@@ -55,6 +57,7 @@ def __dir__():
 
 
 __all__ = [
+    "BACKENDS",
     "Circle",
     "Config",
     "ConfigError",
@@ -79,6 +82,7 @@ __all__ = [
     "run_batch",
     "sample",
     "simulate",
+    "simulate_batch",
     "simulate_jit",
     "spec_from_dict",
 ]
