@@ -55,8 +55,8 @@ class FusedOptions(NamedTuple):
     num_warps: int | None = None  # None: block_size // 32, between 1 and 8
     interpret: bool = False
     band_unroll: int = 0  # bands of at most this many coefficients are written out, else a loop
-    # the a − 1 steps between learning instants as a loop (False, the default: a fifth of the
-    # code at a = 5 and 1.08-1.18× faster on an H200 for every model, benchmarks/RESULTS.md)
+    # the a − 1 steps between learning instants as a loop (False, the default: two steps of code
+    # instead of a, and 1.11-1.18× faster on an H200 for every model, benchmarks/RESULTS.md)
     # or written out (True)
     unroll_inner: bool = False
     debug: bool = False  # pallas_call(debug=True): print the kernel jaxpr and the Triton IR

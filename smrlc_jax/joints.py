@@ -37,51 +37,25 @@ class Joints(tuple):
     def _rbin(self, other, op):
         return Joints(op(other, a) for a in self)
 
-    def __add__(self, o):
-        return self._bin(o, operator.add)
-
-    def __radd__(self, o):
-        return self._rbin(o, operator.add)
-
-    def __sub__(self, o):
-        return self._bin(o, operator.sub)
-
-    def __rsub__(self, o):
-        return self._rbin(o, operator.sub)
-
-    def __mul__(self, o):
-        return self._bin(o, operator.mul)
-
-    def __rmul__(self, o):
-        return self._rbin(o, operator.mul)
-
-    def __truediv__(self, o):
-        return self._bin(o, operator.truediv)
-
-    def __rtruediv__(self, o):
-        return self._rbin(o, operator.truediv)
-
-    def __pow__(self, o):
-        return self._bin(o, operator.pow)
-
     def __neg__(self):
         return Joints(-a for a in self)
-
-    def __lt__(self, o):
-        return self._bin(o, operator.lt)
-
-    def __le__(self, o):
-        return self._bin(o, operator.le)
-
-    def __gt__(self, o):
-        return self._bin(o, operator.gt)
-
-    def __ge__(self, o):
-        return self._bin(o, operator.ge)
 
     def __repr__(self):
         return f"Joints{tuple.__repr__(self)}"
 
+
+def _binary(op):
+    return (lambda self, o: self._bin(o, op)), (lambda self, o: self._rbin(o, op))
+
+
+for _name, _op in (("add", operator.add), ("sub", operator.sub), ("mul", operator.mul),
+                   ("truediv", operator.truediv), ("pow", operator.pow)):  # fmt: skip
+    _f, _r = _binary(_op)
+    setattr(Joints, f"__{_name}__", _f)
+    setattr(Joints, f"__r{_name}__", _r)
+for _name, _op in (("lt", operator.lt), ("le", operator.le), ("gt", operator.gt),
+                   ("ge", operator.ge)):  # fmt: skip
+    setattr(Joints, f"__{_name}__", _binary(_op)[0])
 
 jax.tree_util.register_pytree_node(Joints, lambda j: (tuple(j), None), lambda _, c: Joints(c))
 
