@@ -440,7 +440,13 @@ def _backend_record(problem) -> dict:
 
     c = choose(problem.batch_experiment, problem.batch.disturbance, problem.batch.size,
                backend=problem.backend)  # fmt: skip
-    return {"backend": c.backend, "requested": c.requested, "reason": c.reason, "gradient": "xla"}
+    gradient = "fused" if problem.gradient_mode == "fused" else "xla"
+    return {
+        "backend": c.backend,
+        "requested": c.requested,
+        "reason": c.reason,
+        "gradient": gradient,
+    }
 
 
 def build(setup: Setup, devices=None, backend: str = "auto"):

@@ -25,7 +25,7 @@ interpret mode elsewhere (CPU tests). ``check_supported`` names what is not here
 from __future__ import annotations
 
 import functools
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -180,26 +180,6 @@ class _Slot(NamedTuple):
     shape: tuple  # the leaf's unbatched shape
 
 
-def _pack(leaves, ranks, B, dtype):
-    """Per-rollout rows (k, B) and shared scalars (m,) of the leaves, and each leaf's slot."""
-    rows, shared, slots = [], [], []
-    for x, r in zip(leaves, ranks, strict=True):
-        x = jnp.asarray(x, dtype)
-        if x.ndim == r + 1:
-            shape = x.shape[1:]
-            slots.append(_Slot(True, len(rows), shape))
-            flat = x.reshape(B, -1)
-            rows.extend(flat[:, c] for c in range(flat.shape[1]))
-        elif x.ndim == r:
-            slots.append(_Slot(False, len(shared), x.shape))
-            shared.extend(x.reshape(-1)[c] for c in range(x.size))
-        else:
-            raise ValueError(f"an input has shape {x.shape}; give rank {r} (shared) or {r + 1}")
-    batched = jnp.stack(rows) if rows else jnp.zeros((1, B), dtype)
-    shared = jnp.stack(shared) if shared else jnp.zeros((1,), dtype)
-    return batched, shared, slots
-
-
 def _nested(values: list, shape: tuple):
     """Flat values (row-major) as nested tuples over the leading axes, ``Joints`` over the last."""
     if len(shape) == 0:
@@ -210,80 +190,172 @@ def _nested(values: list, shape: tuple):
     return tuple(_nested(values[i * k : (i + 1) * k], shape[1:]) for i in range(shape[0]))
 
 
-# --- the kernel ------------------------------------------------------------------------------
+# --- the pieces of a kernel body -------------------------------------------------------------
 
 
-def _kernel_fn(exp, tabs: _Tables, opt: FusedOptions, dtype, structure, slots, has_key: bool):
-    """The kernel body for one block of rollouts (closure over the static structure)."""
-    BS = opt.block_size
-    n = exp.plant.n_dof
-    a, dt, P, S, T = exp.a, exp.dt, exp.periods, exp.steps_per_period, exp.T
-    R, nb, Bw, M, m = tabs.R, tabs.n_blocks, tabs.Bw, tabs.M, tabs.m
-    H = tabs.trig.shape[1] // 2
-    learn_on = exp.controller == "smrlc"
-    law = exp.learning
-    decay = float(np.exp(-law.leakage * a * dt))
-    u_max = None if exp.torque_limit is None else J.Joints(float(x) for x in exp.torque_limit)
-    met_rows = _pow2(4 * n + 1)
-    fin_rows = _pow2(2 * n)
-    i32 = jnp.int32
-    treedefs, counts = structure
+class TorqueAcc(NamedTuple):
+    """Per-period torque statistics the kernel accumulates when asked (``torque_stats``)."""
 
-    def zeros():
-        return jnp.zeros((BS,), dtype)
+    sum_u2: Any  # Σ u² of the applied torque over the period
+    sum_du2: Any  # Σ (u_k − u_{k−1})² over the period's steps k ≥ 1
+    u_last: Any  # the applied torque of the last step
 
-    def jzeros():
-        return J.Joints(zeros() for _ in range(n))
 
-    def tile(xs, height):
+class KAcc(NamedTuple):
+    """The running metrics of a period in the kernel: ``step.Acc`` and the torque statistics."""
+
+    acc: Acc
+    torque: TorqueAcc | None
+
+
+METRIC_FIELDS = ("max_e", "sum_e2", "sum_s2", "max_u", "max_ee", "sum_u2", "sum_du2")
+"""The rows of the kernel's per-period metrics output, in order (each n rows, max_ee one row;
+the last two only with torque statistics)."""
+
+
+class Parts:
+    """The pieces of a kernel body for one block of rollouts (the forward kernel here, the adjoint
+    kernel in ``smrlc_jax.fused_adjoint``): unpacking the inputs, the step's inputs, the initial
+    state, the learning law on a coefficient store, one step with the torque statistics. Every
+    per-joint value is a ``Joints`` of (block_size,) arrays."""
+
+    def __init__(self, exp, tabs: _Tables, opt: FusedOptions, dtype, structure, slots, has_key,
+                 stats: bool):  # fmt: skip
+        self.exp, self.tabs, self.opt, self.dtype = exp, tabs, opt, dtype
+        self.structure, self.slots, self.has_key, self.stats = structure, slots, has_key, stats
+        self.BS = opt.block_size
+        self.n = exp.plant.n_dof
+        self.H = tabs.trig.shape[1] // 2
+        self.learn_on = exp.controller == "smrlc"
+        self.law = exp.learning
+        self.decay = float(np.exp(-self.law.leakage * exp.a * exp.dt))
+        self.u_max = (
+            None if exp.torque_limit is None else J.Joints(float(x) for x in exp.torque_limit)
+        )
+        n_met = 4 * self.n + 1 + (2 * self.n if stats else 0)
+        self.met_rows = _pow2(n_met)
+        self.fin_rows = _pow2(2 * self.n)
+
+    # values
+    def zeros(self):
+        return jnp.zeros((self.BS,), self.dtype)
+
+    def jzeros(self, k=None):
+        return J.Joints(self.zeros() for _ in range(self.n if k is None else k))
+
+    def tile(self, xs, height):
         """A (height, BS) array with xs[r] in row r: one 2-D store instead of len(xs) row stores."""
-        rows = jax.lax.broadcasted_iota(jnp.int32, (height, BS), 0)
-        t = jnp.zeros((height, BS), dtype)
+        rows = jax.lax.broadcasted_iota(jnp.int32, (height, self.BS), 0)
+        t = jnp.zeros((height, self.BS), self.dtype)
         for r, x in enumerate(xs):
-            t = jnp.where(rows == r, jnp.broadcast_to(jnp.asarray(x, dtype), (BS,))[None, :], t)
+            x = jnp.broadcast_to(jnp.asarray(x, self.dtype), (self.BS,))
+            t = jnp.where(rows == r, x[None, :], t)
         return t
 
-    def kernel(par_ref, sh_ref, ref_ref, trig_ref, start_ref, uw_ref, ww_ref, c0_ref, *rest):
-        if has_key:
-            key_ref, met_ref, coef_ref, fin_ref = rest
-            k0, k1 = key_ref[0, :], key_ref[1, :]
-        else:
-            met_ref, coef_ref, fin_ref = rest
-
-        def leaf(slot):
+    def slot_values(self, par_ref, sh_ref):
+        """Per input slot, its flat values: (BS,) rows (batched) or scalars (shared)."""
+        out = []
+        for slot in self.slots:
             size = int(np.prod(slot.shape))
             if slot.batched:
-                vals = [par_ref[slot.start + c, :] for c in range(size)]
+                out.append([par_ref[slot.start + c, :] for c in range(size)])
             else:
-                vals = [sh_ref[slot.start + c] for c in range(size)]
-            return _nested(vals, slot.shape)
+                out.append([sh_ref[slot.start + c] for c in range(size)])
+        return out
 
+    def trees(self, values):
+        """(gains, params, nominal, dist) from per-slot flat values; nominal defaults to params,
+        dist to ``NO_DISTURBANCE``."""
+        treedefs, counts = self.structure
         trees, off = [], 0
         for td, cnt in zip(treedefs, counts, strict=True):
-            trees.append(
-                None
-                if td is None
-                else jax.tree_util.tree_unflatten(td, [leaf(s) for s in slots[off : off + cnt]])
-            )
+            if td is None:
+                trees.append(None)
+            else:
+                leaves = [
+                    _nested(v, s.shape)
+                    for v, s in zip(
+                        values[off : off + cnt], self.slots[off : off + cnt], strict=True
+                    )  # fmt: skip
+                ]
+                trees.append(jax.tree_util.tree_unflatten(td, leaves))
             off += cnt
         gains, params, nominal, dist = trees
         nominal = params if nominal is None else nominal
         dist = NO_DISTURBANCE if dist is None else dist
-        lp = loop_for(exp, gains, params, nominal, dist, u_max, rolled=False)
+        return gains, params, nominal, dist
 
-        if learn_on:  # the coefficients start from the given ones (zeros by default)
+    def loop(self, gains, params, nominal, dist):
+        return loop_for(self.exp, gains, params, nominal, dist, self.u_max, rolled=False)
 
-            def init_row(row, carry):
-                coef_ref[row, :] = c0_ref[row, :]
-                return carry
+    def inputs(self, ref_ref, trig_ref, words, dist, k, t_off, k_run):
+        """``step.Inputs`` of step k of the period (t_off: the period's start, k_run: the step's
+        index in the run, for the noise)."""
+        n, m, H, dtype = self.n, self.tabs.m, self.H, self.dtype
+        row = lambda lo, cnt: J.Joints(ref_ref[k, lo + j] for j in range(cnt))
+        draw = lambda stream: J.Joints(
+            noise.normal(words[0], words[1], k_run, stream, j, n, dtype) for j in range(n)
+        )
+        return Inputs(
+            q_d=row(0, n),
+            qd_d=row(n, n),
+            qdd_d=row(2 * n, n),
+            p_d=row(3 * n, m) if m else None,
+            t=t_off + ref_ref[k, 3 * n + m],
+            cos=[trig_ref[k, h] for h in range(H)],
+            sin=[trig_ref[k, H + h] for h in range(H)],
+            meas_noise=draw(noise.MEASUREMENT) if dist.meas_noise_std is not None else None,
+            torque_noise=draw(noise.TORQUE) if dist.torque_noise_std is not None else None,
+        )
 
-            jax.lax.fori_loop(i32(0), i32(n * M), init_row, i32(0))
+    def initial_carry(self, ref_ref, dist) -> Carry:
+        n, BS, dtype = self.n, self.BS, self.dtype
+        q_d0 = J.Joints(jnp.full((BS,), ref_ref[0, j], dtype) for j in range(n))
+        q0 = q_d0 if dist.q0_offset is None else q_d0 + dist.q0_offset
+        qd0 = J.Joints(jnp.full((BS,), ref_ref[0, n + j], dtype) for j in range(n))
+        e0 = measure(q0, dist, None) - q_d0
+        z = self.jzeros
+        return Carry(q0, qd0, e0, z(), z(), z(), z())
 
-        def node_at(start, b):
-            node = start + b
-            return jnp.where(node >= M, node - M, node)
+    def zero_acc(self) -> KAcc:
+        # max_ee as a one-entry Joints: its running max propagates NaN as XLA's does
+        z = self.jzeros
+        acc = Acc(z(), z(), z(), z(), J.Joints([self.zeros()]))
+        return KAcc(acc, TorqueAcc(z(), z(), z()) if self.stats else None)
 
-        def band_term(node, b, r, S_acc, w_new):
+    def metric_values(self, acc: KAcc) -> list:
+        a, t = acc
+        out = [*a.max_e, *a.sum_e2, *a.sum_s2, *a.max_u, *a.max_ee]
+        return out + ([*t.sum_u2, *t.sum_du2] if t is not None else [])
+
+    def advance(self, lp, c: Carry, acc: KAcc, x: Inputs, learn, k):
+        """``step.step`` and the torque statistics (k: the step's index in the period)."""
+        c, a, aux, (_, _, _, u, _) = step(lp, c, acc.acc, x, learn)
+        t = acc.torque
+        if t is not None:
+            on = (k > 0).astype(self.dtype)
+            du = u - t.u_last
+            t = TorqueAcc(t.sum_u2 + u * u, t.sum_du2 + on * (du * du), u)
+        return c, KAcc(a, t), aux
+
+    # the coefficient store
+    def node_at(self, start, b):
+        M = self.tabs.M
+        node = start + b
+        return jnp.where(node >= M, node - M, node)
+
+    def band_rows(self, start):
+        """The store's rows of this block's band, [j][b]: joint j's coefficient b of the band."""
+        M = self.tabs.M
+        return [[j * M + self.node_at(start, jnp.int32(b)) for b in range(self.tabs.Bw)]
+                for j in range(self.n)]  # fmt: skip
+
+    def ref_learner(self, coef_ref, uw_ref, ww_ref, start, r, gains):
+        """``learn(S)`` updating the band's rows of ``coef_ref`` (the forward kernel's store)."""
+        n, M, Bw, law, decay = self.n, self.tabs.M, self.tabs.Bw, self.law, self.decay
+        i32 = jnp.int32
+
+        def band_term(node, b, S_acc, w_new):
             u_b, w_b = uw_ref[r, b], ww_ref[r, b]
             out = []
             for j in range(n):
@@ -293,133 +365,174 @@ def _kernel_fn(exp, tabs: _Tables, opt: FusedOptions, dtype, structure, slots, h
                 out.append(w_b * c if w_new is None else w_new[j] + w_b * c)
             return out
 
-        def learner(start, r):
-            def learn(S_acc):
-                if Bw <= opt.band_unroll:
-                    w_new = None
-                    for b in range(Bw):
-                        w_new = band_term(node_at(start, i32(b)), b, r, S_acc, w_new)
-                else:
-                    w_new = jax.lax.fori_loop(
-                        i32(0),
-                        i32(Bw),
-                        lambda b, w: band_term(node_at(start, b), b, r, S_acc, w),
-                        [zeros() for _ in range(n)],
-                    )
-                return J.Joints(w_new), None
+        def learn(S_acc):
+            if Bw <= self.opt.band_unroll:
+                w_new = None
+                for b in range(Bw):
+                    w_new = band_term(self.node_at(start, i32(b)), b, S_acc, w_new)
+            else:
+                w_new = jax.lax.fori_loop(
+                    i32(0),
+                    i32(Bw),
+                    lambda b, w: band_term(self.node_at(start, b), b, S_acc, w),
+                    [self.zeros() for _ in range(n)],
+                )
+            return J.Joints(w_new), None
 
-            return learn
+        return learn
 
-        def inputs(k, t_off, k_run):
-            row = lambda lo, cnt: J.Joints(ref_ref[k, lo + j] for j in range(cnt))
-            draw = lambda stream: J.Joints(
-                noise.normal(k0, k1, k_run, stream, j, n, dtype) for j in range(n)
-            )
-            return Inputs(
-                q_d=row(0, n),
-                qd_d=row(n, n),
-                qdd_d=row(2 * n, n),
-                p_d=row(3 * n, m) if m else None,
-                t=t_off + ref_ref[k, 3 * n + m],
-                cos=[trig_ref[k, h] for h in range(H)],
-                sin=[trig_ref[k, H + h] for h in range(H)],
-                meas_noise=draw(noise.MEASUREMENT) if dist.meas_noise_std is not None else None,
-                torque_noise=draw(noise.TORQUE) if dist.torque_noise_std is not None else None,
-            )
+    def pure_learner(self, band, u_row, w_row, gains):
+        """``learn(S)`` on band values held as values ([j][b], ``band_rows``' order): returns
+        (ŵ_new, the updated band). u_row, w_row: the update and synthesis weights of the band."""
+        law, decay = self.law, self.decay
 
-        def leak_outside_band(start):
-            """The coefficients outside this block's band decay as the band did (decay**R)."""
+        def learn(S_acc):
+            new, w_new = [], []
+            for j in range(self.n):
+                cj = [
+                    update_coefficients(c, u_b, S_acc[j], gains.K_L[j], law, decay)
+                    for c, u_b in zip(band[j], u_row, strict=True)
+                ]
+                w = w_row[0] * cj[0]
+                for c, w_b in zip(cj[1:], w_row[1:], strict=True):
+                    w = w + w_b * c
+                new.append(cj)
+                w_new.append(w)
+            return J.Joints(w_new), new
 
-            def body(b, carry):
-                node = node_at(start, b)
-                for j in range(n):
-                    coef_ref[j * M + node, :] = coef_ref[j * M + node, :] * (decay**R)
+        return learn
+
+    def leak_outside_band(self, coef_ref, start, factor):
+        """Rows outside this block's band scaled by ``factor`` (decay**R: they decay as the band
+        did; the adjoint kernel scales their cotangents by the same factor)."""
+        n, M, Bw = self.n, self.tabs.M, self.tabs.Bw
+
+        def body(b, carry):
+            node = self.node_at(start, b)
+            for j in range(n):
+                coef_ref[j * M + node, :] = coef_ref[j * M + node, :] * factor
+            return carry
+
+        jax.lax.fori_loop(jnp.int32(Bw), jnp.int32(M), body, jnp.int32(0))
+
+    @property
+    def leaks_outside_band(self) -> bool:
+        return self.learn_on and self.law.leakage > 0 and self.tabs.M > self.tabs.Bw
+
+    def run_block(self, lp, gains, dist, refs, jb, c, acc, t_off, k_base, coef_ref):
+        """Block jb of the period (R learning steps of a steps each) on the store ``coef_ref``."""
+        ref_ref, trig_ref, start_ref, uw_ref, ww_ref, words = refs
+        R, a, i32 = self.tabs.R, self.exp.a, jnp.int32
+        start = start_ref[jb]
+
+        def one(k, c, acc, learn):
+            x = self.inputs(ref_ref, trig_ref, words, dist, k, t_off, k_base + k.astype(jnp.uint32))
+            c, acc, _ = self.advance(lp, c, acc, x, learn, k)
+            return c, acc
+
+        def lstep(r, carry):
+            c, acc = carry
+            k0 = (jb * R + r) * a
+            learn = self.ref_learner(coef_ref, uw_ref, ww_ref, start, r, gains)
+            c, acc = one(k0, c, acc, learn if self.learn_on else None)
+            if self.opt.unroll_inner or a == 1:
+                for i in range(1, a):
+                    c, acc = one(k0 + i, c, acc, None)
+                return c, acc
+            return jax.lax.fori_loop(i32(1), i32(a), lambda i, ca: one(k0 + i, *ca, None), (c, acc))
+
+        c, acc = jax.lax.fori_loop(i32(0), i32(R), lstep, (c, acc))
+        if self.leaks_outside_band:
+            self.leak_outside_band(coef_ref, start, self.decay**R)
+        return c, acc
+
+    def period_start(self, p):
+        """(t_off, k_base): the period's start time and its first step's index in the run."""
+        t_off = p.astype(self.dtype) * jnp.asarray(self.exp.T, self.dtype)
+        return t_off, p.astype(jnp.uint32) * np.uint32(self.exp.steps_per_period)
+
+
+def carry_values(c: Carry) -> list:
+    return [v for field in c for v in field]
+
+
+def carry_from(values, n: int) -> Carry:
+    return Carry(*(J.Joints(values[i * n : (i + 1) * n]) for i in range(len(Carry._fields))))
+
+
+# --- the forward kernel ----------------------------------------------------------------------
+
+
+def _kernel_fn(parts: Parts, checkpoints: bool):
+    """The forward kernel body. With ``checkpoints`` it also stores, at the start of every
+    period, the carry and the whole coefficient store (what the adjoint kernel restarts from)."""
+    exp, tabs = parts.exp, parts.tabs
+    n, P, M = parts.n, exp.periods, tabs.M
+    i32 = jnp.int32
+
+    def kernel(par_ref, sh_ref, ref_ref, trig_ref, start_ref, uw_ref, ww_ref, c0_ref, *rest):
+        rest = list(rest)
+        words = None
+        if parts.has_key:
+            key_ref = rest.pop(0)
+            words = (key_ref[0, :], key_ref[1, :])
+        met_ref, coef_ref, fin_ref = rest[:3]
+        ckc_ref, ckw_ref = rest[3:] if checkpoints else (None, None)
+        gains, params, nominal, dist = parts.trees(parts.slot_values(par_ref, sh_ref))
+        lp = parts.loop(gains, params, nominal, dist)
+        refs = (ref_ref, trig_ref, start_ref, uw_ref, ww_ref, words)
+
+        if parts.learn_on:  # the coefficients start from the given ones (zeros by default)
+
+            def init_row(row, carry):
+                coef_ref[row, :] = c0_ref[row, :]
                 return carry
 
-            jax.lax.fori_loop(i32(Bw), i32(M), body, i32(0))
+            jax.lax.fori_loop(i32(0), i32(n * M), init_row, i32(0))
 
         def period(p, c):
-            # max_ee as a one-entry Joints: its running max propagates NaN as XLA's does
-            acc = Acc(jzeros(), jzeros(), jzeros(), jzeros(), J.Joints([zeros()]))
-            t_off = p.astype(dtype) * jnp.asarray(T, dtype)
-            k_base = p.astype(jnp.uint32) * np.uint32(S)
+            if checkpoints:
+                for i, v in enumerate(carry_values(c)):
+                    ckc_ref[p, i, :] = v
+                if parts.learn_on:
 
-            def block(jb, carry):
-                start = start_ref[jb]
+                    def save_row(row, carry):
+                        ckw_ref[p, row, :] = coef_ref[row, :]
+                        return carry
 
-                def one(k, c, acc, learn):
-                    x = inputs(k, t_off, k_base + k.astype(jnp.uint32))
-                    c, acc, _, _ = step(lp, c, acc, x, learn)
-                    return c, acc
-
-                def lstep(r, carry):
-                    c, acc = carry
-                    k0_ = (jb * R + r) * a
-                    c, acc = one(k0_, c, acc, learner(start, r) if learn_on else None)
-                    if opt.unroll_inner or a == 1:
-                        for i in range(1, a):
-                            c, acc = one(k0_ + i, c, acc, None)
-                        return c, acc
-                    return jax.lax.fori_loop(
-                        i32(1), i32(a), lambda i, ca: one(k0_ + i, *ca, None), (c, acc)
-                    )
-
-                carry = jax.lax.fori_loop(i32(0), i32(R), lstep, carry)
-                if learn_on and law.leakage > 0 and M > Bw:
-                    leak_outside_band(start)
-                return carry
-
-            c, acc = jax.lax.fori_loop(i32(0), i32(nb), block, (c, acc))
-            met_ref[p, :, :] = tile(
-                [*acc.max_e, *acc.sum_e2, *acc.sum_s2, *acc.max_u, *acc.max_ee], met_rows
+                    jax.lax.fori_loop(i32(0), i32(n * M), save_row, i32(0))
+            t_off, k_base = parts.period_start(p)
+            block = lambda jb, ca: parts.run_block(
+                lp, gains, dist, refs, jb, *ca, t_off, k_base, coef_ref
             )
+            c, acc = jax.lax.fori_loop(i32(0), i32(tabs.n_blocks), block, (c, parts.zero_acc()))
+            met_ref[p, :, :] = parts.tile(parts.metric_values(acc), parts.met_rows)
             return c
 
-        q_d0 = J.Joints(jnp.full((BS,), ref_ref[0, j], dtype) for j in range(n))
-        q0 = q_d0 if dist.q0_offset is None else q_d0 + dist.q0_offset
-        qd0 = J.Joints(jnp.full((BS,), ref_ref[0, n + j], dtype) for j in range(n))
-        e0 = measure(q0, dist, None) - q_d0
-        c = Carry(q0, qd0, e0, jzeros(), jzeros(), jzeros(), jzeros())
-        c = jax.lax.fori_loop(i32(0), i32(P), period, c)
-        fin_ref[:, :] = tile([*c.q, *c.qd], fin_rows)
+        c = jax.lax.fori_loop(i32(0), i32(P), period, parts.initial_carry(ref_ref, dist))
+        fin_ref[:, :] = parts.tile([*c.q, *c.qd], parts.fin_rows)
 
-    return kernel, met_rows, fin_rows
+    return kernel
 
 
 def _pow2(k: int) -> int:
     return 1 << max(0, (k - 1).bit_length())
 
 
-def _fused_call(exp, tabs, opt, dtype, Bp, kernel, met_rows, fin_rows, shapes, has_key):
-    BS = opt.block_size
-    P, M, n = exp.periods, tabs.M, exp.plant.n_dof
+def pallas_call(parts: Parts, kernel, Bp: int, inputs: list, outputs: list, name: str):
+    """``pl.pallas_call`` of ``kernel`` over the Bp // block_size blocks of rollouts.
 
-    def full(shape):
-        return pl.BlockSpec(shape, lambda i: (0,) * len(shape))
+    inputs: (shape, per_rollout) per input in the kernel's order: per-rollout inputs have the
+    rollout last (shape (..., Bp)) and are cut into blocks, the others are read whole. outputs:
+    the shapes (..., Bp) of the per-rollout outputs."""
+    opt, BS = parts.opt, parts.BS
 
-    n_rows, n_shared = shapes
-    in_specs = [
-        pl.BlockSpec((n_rows, BS), lambda i: (0, i)),
-        full((n_shared,)),
-        full(tabs.ref.shape),
-        full(tabs.trig.shape),
-        full(tabs.start.shape),
-        full(tabs.uw.shape),
-        full(tabs.ww.shape),
-        pl.BlockSpec((n * M, BS), lambda i: (0, i)),
-    ]
-    if has_key:
-        in_specs.append(pl.BlockSpec((2, BS), lambda i: (0, i)))
-    out_specs = [
-        pl.BlockSpec((P, met_rows, BS), lambda i: (0, 0, i)),
-        pl.BlockSpec((n * M, BS), lambda i: (0, i)),
-        pl.BlockSpec((fin_rows, BS), lambda i: (0, i)),
-    ]
-    out_shape = [
-        jax.ShapeDtypeStruct((P, met_rows, Bp), dtype),
-        jax.ShapeDtypeStruct((n * M, Bp), dtype),
-        jax.ShapeDtypeStruct((fin_rows, Bp), dtype),
-    ]
+    def spec(shape, per_rollout):
+        if per_rollout:
+            k = len(shape) - 1
+            return pl.BlockSpec((*shape[:-1], BS), lambda i: (0,) * k + (i,))
+        return pl.BlockSpec(tuple(shape), lambda i: (0,) * len(shape))
+
     kw = {}
     if not opt.interpret:
         from jax.experimental.pallas import triton as pltriton
@@ -430,13 +543,13 @@ def _fused_call(exp, tabs, opt, dtype, Bp, kernel, met_rows, fin_rows, shapes, h
         kw["compiler_params"] = pltriton.CompilerParams(num_warps=nw, num_stages=1)
     return pl.pallas_call(
         kernel,
-        out_shape=out_shape,
+        out_shape=[jax.ShapeDtypeStruct(tuple(s), parts.dtype) for s in outputs],
         grid=(Bp // BS,),
-        in_specs=in_specs,
-        out_specs=out_specs,
+        in_specs=[spec(s, r) for s, r in inputs],
+        out_specs=[spec(s, True) for s in outputs],
         interpret=opt.interpret,
         debug=opt.debug,
-        name="smrlc_fused",
+        name=name,
         **kw,
     )
 
@@ -448,8 +561,48 @@ def _pad(x, pad):
     return jnp.concatenate([x, jnp.broadcast_to(x[:, -1:], (x.shape[0], pad))], axis=1)
 
 
-@functools.partial(jax.jit, static_argnames=("exp", "opt"))
-def _simulate_fused(exp, opt, gains, plant_params, nominal_params, disturbance, key, init_coeffs):
+class Static(NamedTuple):
+    """What a fused call is built from besides the arrays (hashable)."""
+
+    exp: Experiment
+    opt: FusedOptions
+    stats: bool  # torque statistics (Σu², Σ(Δu)²) in the metrics
+    treedefs: tuple  # of (gains, params, nominal, dist): a treedef or None
+    counts: tuple
+    slots: tuple  # a _Slot per leaf
+    has_key: bool
+    B: int
+    Bp: int
+
+    harmonics: int  # of the periodic disturbance (0: none)
+
+    @property
+    def dtype(self):
+        return jnp.dtype(self.exp.dtype)
+
+    def tables(self) -> _Tables:
+        return _tables(self.exp, self.dtype, self.harmonics)
+
+    def parts(self, tabs: _Tables | None = None) -> Parts:
+        tabs = self.tables() if tabs is None else tabs
+        structure = (self.treedefs, self.counts)
+        return Parts(self.exp, tabs, self.opt, self.dtype, structure, self.slots, self.has_key,
+                     self.stats)  # fmt: skip
+
+
+class Packed(NamedTuple):
+    """The arrays of a fused call: the inputs' leaves, the noise key words (2, Bp) or None, the
+    initial coefficients (n·M, Bp)."""
+
+    leaves: tuple
+    words: Any
+    c0: Any
+
+
+def pack(exp, opt, gains, plant_params, nominal_params, disturbance, key, init_coeffs,
+         stats: bool = False):  # fmt: skip
+    """(Static, Packed) of a fused call: leaves flattened, shapes checked, the batch
+    padded to a multiple of the block size."""
     dtype = jnp.dtype(exp.dtype)
     n = exp.plant.n_dof
     dist = NO_DISTURBANCE if disturbance is None else disturbance
@@ -467,18 +620,20 @@ def _simulate_fused(exp, opt, gains, plant_params, nominal_params, disturbance, 
         counts.append(len(lv))
     ranks = r_g + r_p + r_n + (r_d if trees[3] is not None else [])
     has_key = dist.needs_key
+    B = batch_size(exp, gains, plant_params, nominal_params, disturbance, key if has_key else None)
+    slots = _slots(leaves, ranks)
+    leaves = tuple(jnp.asarray(x, dtype) for x in leaves)
+    harmonics = 0 if dist.periodic_cos is None else int(np.shape(dist.periodic_cos)[-2])
+    M = _tables(exp, dtype, harmonics).M
+    BS = opt.block_size
+    Bp = -(-B // BS) * BS
+    pad = Bp - B
+    words = None
     if has_key:
         if key is None:
             raise ValueError("this disturbance draws noise: pass key=jax.random.key(seed)")
         kw0, kw1 = noise.key_words(key)
-    B = batch_size(exp, gains, plant_params, nominal_params, disturbance, key if has_key else None)
-    par, shared, slots = _pack(leaves, ranks, B, dtype)
-    harmonics = 0 if dist.periodic_cos is None else int(np.shape(dist.periodic_cos)[-2])
-    tabs = _tables(exp, dtype, harmonics)
-    BS, M = opt.block_size, tabs.M
-    Bp = -(-B // BS) * BS
-    pad = Bp - B
-    par = _pad(par, pad)
+        words = _pad(jnp.stack([jnp.broadcast_to(kw0, (B,)), jnp.broadcast_to(kw1, (B,))]), pad)
     if init_coeffs is None:
         c0 = jnp.zeros((n * M, Bp), dtype)
     else:
@@ -488,57 +643,153 @@ def _simulate_fused(exp, opt, gains, plant_params, nominal_params, disturbance, 
         if c.shape != (B, M, n):
             raise ValueError(f"init_coeffs has shape {c.shape}; give {(M, n)} or {(B, M, n)}")
         c0 = _pad(jnp.transpose(c, (2, 1, 0)).reshape(n * M, B), pad)
-    kernel, met_rows, fin_rows = _kernel_fn(
-        exp, tabs, opt, dtype, (treedefs, counts), slots, has_key
-    )
-    call = _fused_call(
-        exp,
-        tabs,
-        opt,
-        dtype,
-        Bp,
-        kernel,
-        met_rows,
-        fin_rows,
-        (par.shape[0], shared.shape[0]),
-        has_key,
-    )
-    args = [
-        par,
-        shared,
+    st = Static(exp, opt, stats, tuple(treedefs), tuple(counts), slots, has_key, B, Bp, harmonics)
+    return st, Packed(leaves, words, c0)
+
+
+def _slots(leaves, ranks) -> tuple:
+    slots, n_rows, n_shared = [], 0, 0
+    for x, r in zip(leaves, ranks, strict=True):
+        nd = np.ndim(x)
+        if nd == r + 1:
+            shape = tuple(np.shape(x)[1:])
+            slots.append(_Slot(True, n_rows, shape))
+            n_rows += int(np.prod(shape))
+        elif nd == r:
+            slots.append(_Slot(False, n_shared, tuple(np.shape(x))))
+            n_shared += int(np.prod(np.shape(x)))
+        else:
+            raise ValueError(f"an input has shape {np.shape(x)}; give rank {r} (shared) or {r + 1}")
+    return tuple(slots)
+
+
+def rows_and_shared(st: Static, leaves, dtype):
+    """The leaves as per-rollout rows (k, Bp) and shared scalars (m,) (the kernel's inputs)."""
+    rows, shared = [], []
+    for x, slot in zip(leaves, st.slots, strict=True):
+        if slot.batched:
+            flat = x.reshape(st.B, -1)
+            rows.extend(flat[:, c] for c in range(flat.shape[1]))
+        else:
+            shared.extend(x.reshape(-1)[c] for c in range(x.size))
+    par = jnp.stack(rows) if rows else jnp.zeros((1, st.B), dtype)
+    sh = jnp.stack(shared) if shared else jnp.zeros((1,), dtype)
+    return _pad(par, st.Bp - st.B), sh
+
+
+def table_inputs(tabs: _Tables) -> list:
+    return [
         jnp.asarray(tabs.ref),
         jnp.asarray(tabs.trig),
         jnp.asarray(tabs.start),
         jnp.asarray(tabs.uw),
         jnp.asarray(tabs.ww),
-        c0,
     ]
-    if has_key:
-        words = jnp.stack([jnp.broadcast_to(kw0, (B,)), jnp.broadcast_to(kw1, (B,))])
-        args.append(_pad(words, pad))
-    met, coef, fin = call(*args)
-    met, coef, fin = met[:, :, :B], coef[:, :B], fin[: 2 * n, :B]
-    S = exp.steps_per_period
 
-    def joints(lo):  # (P, n, B) -> (B, P, n)
-        return jnp.transpose(met[:, lo : lo + n], (2, 0, 1))
 
-    metrics = Metrics(
-        max_abs_error=joints(0),
-        rms_error=jnp.sqrt(joints(n) / S),
-        rms_s=jnp.sqrt(joints(2 * n) / S),
-        max_abs_torque=joints(3 * n),
-        ee_max_error=met[:, 4 * n].T if tabs.m else jnp.full((B, exp.periods), jnp.nan, dtype),
+def forward(st: Static, pk: Packed, checkpoints: bool = False):
+    """The forward kernel: (met (P, met_rows, Bp), coef (n·M, Bp), fin (fin_rows, Bp)) and, with
+    ``checkpoints``, the carry (P, 7n, Bp) and the store (P, n·M, Bp) at each period's start."""
+    tabs = st.tables()
+    parts = st.parts(tabs)
+    par, sh = rows_and_shared(st, pk.leaves, st.dtype)
+    n, P, M, Bp = parts.n, st.exp.periods, tabs.M, st.Bp
+    args = [par, sh, *table_inputs(tabs), pk.c0]
+    ins = [(par.shape, True), (sh.shape, False)] + [(x.shape, False) for x in args[2:7]]
+    ins.append((pk.c0.shape, True))
+    if st.has_key:
+        args.append(pk.words)
+        ins.append((pk.words.shape, True))
+    outs = [(P, parts.met_rows, Bp), (n * M, Bp), (parts.fin_rows, Bp)]
+    if checkpoints:
+        outs += [(P, len(Carry._fields) * n, Bp), (P, n * M, Bp)]
+    call = pallas_call(parts, _kernel_fn(parts, checkpoints), Bp, ins, outs, "smrlc_fused")
+    return tuple(call(*args))
+
+
+def split_metrics(st: Static, met):
+    """The metrics output (P, met_rows, Bp) as one array per field of ``METRIC_FIELDS``
+    ((P, n, Bp); max_ee (P, 1, Bp); the torque fields None without statistics)."""
+    n = st.exp.plant.n_dof
+    out, lo = [], 0
+    for f in METRIC_FIELDS:
+        if f in ("sum_u2", "sum_du2") and not st.stats:
+            out.append(None)
+            continue
+        k = 1 if f == "max_ee" else n
+        out.append(met[:, lo : lo + k])
+        lo += k
+    return tuple(out)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def kernel_outputs(st: Static, pk: Packed):
+    """(metric fields, coef, fin) of the forward kernel; differentiable in the leaves and the
+    initial coefficients (reverse mode: ``smrlc_jax.fused_adjoint``)."""
+    met, coef, fin = forward(st, pk)
+    return split_metrics(st, met), coef, fin
+
+
+def _kernel_outputs_fwd(st, pk):
+    from smrlc_jax import fused_adjoint
+
+    return fused_adjoint.fwd(st, pk)
+
+
+def _kernel_outputs_bwd(st, res, cts):
+    from smrlc_jax import fused_adjoint
+
+    return fused_adjoint.bwd(st, res, cts)
+
+
+kernel_outputs.defvjp(_kernel_outputs_fwd, _kernel_outputs_bwd, symbolic_zeros=True)
+
+
+@functools.partial(jax.jit, static_argnames=("exp", "opt", "torque_stats"))
+def _simulate_fused(exp, opt, gains, plant_params, nominal_params, disturbance, key, init_coeffs,
+                    torque_stats: bool = False):  # fmt: skip
+    """``SimResult`` of the batch and, with ``torque_stats``, the per-period RMS of the applied
+    torque and of its step-to-step change ((B, P, n) each; else None, None)."""
+    dtype = jnp.dtype(exp.dtype)
+    n = exp.plant.n_dof
+    st, pk = pack(
+        exp, opt, gains, plant_params, nominal_params, disturbance, key, init_coeffs, torque_stats
     )
+    B, S = st.B, exp.steps_per_period
+    fields, coef, fin = kernel_outputs(st, pk)
+    f = dict(zip(METRIC_FIELDS, fields, strict=True))
+    fin = fin[: 2 * n, :B]
+
+    def joints(x):  # (P, n, Bp) -> (B, P, n)
+        return jnp.transpose(x[:, :, :B], (2, 0, 1))
+
+    has_fk = exp.plant.forward_kinematics is not None
+    metrics = Metrics(
+        max_abs_error=joints(f["max_e"]),
+        rms_error=jnp.sqrt(joints(f["sum_e2"]) / S),
+        rms_s=jnp.sqrt(joints(f["sum_s2"]) / S),
+        max_abs_torque=joints(f["max_u"]),
+        ee_max_error=f["max_ee"][:, 0, :B].T
+        if has_fk
+        else jnp.full((B, exp.periods), jnp.nan, dtype),
+    )
+    M = coef.shape[0] // n
     if exp.controller == "smrlc":
-        coeffs = jnp.transpose(coef.reshape(n, M, B), (2, 1, 0))
+        coeffs = jnp.transpose(coef[:, :B].reshape(n, M, B), (2, 1, 0))
     else:
         coeffs = jnp.zeros((B, 1, n), dtype)
     finite = jnp.all(jnp.isfinite(metrics.max_abs_error), axis=(1, 2)) & jnp.all(
         jnp.isfinite(fin), axis=0
     )
     diverged = ~finite | jnp.any(metrics.max_abs_error > exp.divergence_threshold, axis=(1, 2))
-    return SimResult(metrics=metrics, diverged=diverged, coeffs=coeffs, trace=None)
+    res = SimResult(metrics=metrics, diverged=diverged, coeffs=coeffs, trace=None)
+    if not torque_stats:
+        return res, None, None
+    return (
+        res,
+        jnp.sqrt(joints(f["sum_u2"]) / S),
+        jnp.sqrt(joints(f["sum_du2"]) / max(S - 1, 1)),
+    )
 
 
 def default_interpret() -> bool:
@@ -588,23 +839,6 @@ def simulate_fused(
         band_unroll=band_unroll,
         unroll_inner=unroll_inner,
     )
-    return _forward_only(
-        exp, opt, gains, plant_params, nominal_params, disturbance, key, init_coeffs
-    )
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
-def _forward_only(exp, opt, gains, plant_params, nominal_params, disturbance, key, init_coeffs):
     return _simulate_fused(
         exp, opt, gains, plant_params, nominal_params, disturbance, key, init_coeffs
-    )
-
-
-def _no_vjp(*_):
-    raise NotImplementedError(
-        "gradients through backend='fused' are not implemented yet: differentiate "
-        "backend='xla' (smrlc_jax.sim.simulate)"
-    )
-
-
-_forward_only.defvjp(_no_vjp, _no_vjp)
+    )[0]

@@ -309,7 +309,9 @@ def _on_cpu(backend: str | None) -> bool:
     return (backend or jax.default_backend()) == "cpu"
 
 
-GRADIENT_MODES = ("auto",) + derivatives.MODES
+GRADIENT_MODES = ("auto",) + derivatives.MODES + ("fused",)
+"""'reverse' and 'forward' differentiate the XLA program; 'fused' is reverse mode through the fused
+kernel (``smrlc_jax.fused_adjoint``); 'auto' picks (``Problem.gradient_mode``)."""
 # 'auto' takes forward mode on accelerators up to this many free gain entries. Tuning-loss
 # gradient, 10 periods, batch 4096 (benchmarks/RESULTS.md, "Gradient"): forward mode over the
 # 15 entries 6.5× its forward on an H200 (5.35 s against 0.83 s); reverse mode 26× its forward
@@ -777,8 +779,9 @@ class Problem:
     # forward passes and the reverse-mode gradient; forward mode runs on the first device.
     devices: tuple | None = None
     # Backend of the forward evaluations (held-out, candidate selection, random search, the
-    # gradient's timing reference): 'auto' | 'xla' | 'fused' (``smrlc_jax.backend``). The
-    # gradient itself always runs on XLA (the fused kernel is forward only).
+    # gradient's timing reference): 'auto' | 'xla' | 'fused' (``smrlc_jax.backend``). With
+    # gradient 'auto', the gradient goes through the fused kernel where this picks it for the
+    # training batch (``gradient_mode``).
     backend: str = "auto"
 
     def __post_init__(self):
@@ -802,6 +805,12 @@ class Problem:
             self.loss = dataclasses.replace(self.loss, simulated=sim)
         if self.loss.uses_bound:
             self.loss.bound.validate()
+        if self.gradient == "fused" and self.loss.uses_simulation:
+            problems = self.fused_gradient_problems()
+            if problems:
+                raise ValueError(
+                    "gradient = 'fused': " + "; ".join(problems) + "; use gradient = 'auto'"
+                )
 
     @property
     def uses_surrogate(self) -> bool:
@@ -810,15 +819,46 @@ class Problem:
 
     @property
     def gradient_mode(self) -> str:
-        """'reverse' or 'forward': what ``gradient`` means on this backend for these gains."""
+        """'reverse', 'forward' (XLA) or 'fused': what ``gradient`` means here. 'auto' is
+        'fused' where the training batch's forward runs on the fused kernel (``backend``: a GPU
+        and a large enough batch under 'auto', or 'fused' asked for) and the kernel can
+        differentiate it, else ``gradient_mode``'s choice between reverse and forward."""
+        if self.gradient == "fused":
+            return "fused"
+        if self.gradient == "auto" and self.loss.uses_simulation and self.fused_gradient_ok:
+            return "fused"
         return gradient_mode(self.gradient, None, self.param.size)
+
+    @property
+    def fused_gradient_ok(self) -> bool:
+        """Whether the training batch runs on the fused kernel and the kernel differentiates it."""
+        return not self.fused_gradient_problems(require_choice=True)
+
+    def fused_gradient_problems(self, require_choice: bool = False) -> list[str]:
+        """What keeps the gradient from the fused kernel (empty: nothing). require_choice: also
+        that ``backend`` picks the fused kernel for the training batch."""
+        from smrlc_jax.fused import unsupported
+        from smrlc_jax.fused_adjoint import unsupported_gradient
+
+        exp = self._train_exp_base()
+        out = unsupported(exp, self.batch.disturbance) + unsupported_gradient(exp)
+        if self.devices is not None and len(self.devices) > 1:
+            out.append("the samples are split over several devices (the kernel runs on one)")
+        if require_choice and not out:
+            c = choose(exp, self.batch.disturbance, self.batch.size, backend=self.backend)
+            if c.backend != "fused":
+                out.append(c.reason)
+        return out
 
     @property
     def train_exp(self) -> Experiment:
         """The experiment the gradient runs: remat on in reverse mode (forward mode stores
         nothing, so it has nothing to recompute), the surrogate law, train_periods."""
+        return dataclasses.replace(self._train_exp_base(), remat=self.gradient_mode == "reverse")
+
+    def _train_exp_base(self) -> Experiment:
         e = self.batch_experiment
-        kw = {"remat": self.gradient_mode == "reverse"}
+        kw = {}
         if self.train_periods is not None:
             kw["periods"] = self.train_periods
         if self.uses_surrogate:
@@ -893,6 +933,10 @@ def objective(problem: Problem, theta: dict, delta=None):
     """(loss, aux) of θ as the optimiser sees it (the training experiment, δ_t = ``delta``), on
     one device (traceable: what ``value_and_grad`` differentiates without a sample split)."""
     gains, sim_gains = _gains_pair(problem, theta, delta)
+    obs = None
+    if problem.gradient_mode == "fused" and problem.loss.uses_simulation:
+        stats = problem.loss.simulated.torque_stats
+        obs = observe_fused(problem.train_exp, sim_gains, problem.batch, stats)
     value, aux, _ = loss_of_gains(
         problem.loss,
         problem.train_exp,
@@ -900,23 +944,31 @@ def objective(problem: Problem, theta: dict, delta=None):
         problem.batch,
         reaching=problem.experiment.reaching,
         sim_gains=sim_gains,
+        obs=obs,
         group=gradient_group(),
     )
     return value, aux
 
 
+def observe_fused(exp: Experiment, gains: Gains, batch: SampleBatch, torque_stats: bool = False):
+    """``observe`` on the fused kernel (differentiable in reverse mode: ``fused_adjoint``)."""
+    from smrlc_jax.fused import FusedOptions, _simulate_fused, check_supported, default_interpret
+
+    check_supported(exp, batch.disturbance)
+    opt = FusedOptions(interpret=default_interpret())
+    res, u_rms, du_rms = _simulate_fused(
+        exp, opt, gains, batch.plant_params, batch.nominal_params, batch.disturbance, batch.keys,
+        None, torque_stats,
+    )  # fmt: skip
+    return Observation(res.metrics, res.diverged, u_rms, du_rms)
+
+
 def _observe_samples(problem: Problem, exp: Experiment, gains: Gains, batch, torque_stats, group):
     """``observe`` of ``batch`` (the training batch or another), split over the problem's devices
     when it has several (forward only; ``group(n)`` gives each share's group size)."""
-    if not torque_stats:  # the fused kernel returns metrics only
-        choice = choose(exp, batch.disturbance, batch.size, backend=problem.backend)
-        if choice.backend == "fused":
-            from smrlc_jax.fused import simulate_fused
-
-            res = simulate_fused(
-                exp, gains, batch.plant_params, batch.nominal_params, batch.disturbance, batch.keys
-            )
-            return Observation(res.metrics, res.diverged, None, None)
+    choice = choose(exp, batch.disturbance, batch.size, backend=problem.backend)
+    if choice.backend == "fused":
+        return observe_fused(exp, gains, batch, torque_stats)
     split = problem.sample_split(batch)
     if split is None:
         return observe(exp, gains, batch, torque_stats, group(batch.size))
@@ -967,7 +1019,8 @@ def value_and_grad(problem: Problem, delta=None, has_aux: bool = False):
         value, aux = objective(problem, th, delta)
         return (value, aux) if has_aux else value
 
-    return derivatives.value_and_grad(f, problem.gradient_mode, has_aux=has_aux)
+    mode = problem.gradient_mode
+    return derivatives.value_and_grad(f, "reverse" if mode == "fused" else mode, has_aux=has_aux)
 
 
 def _split_value_and_grad(problem: Problem, split, delta, has_aux: bool):

@@ -105,7 +105,12 @@ def with_derivatives_of(value_fn: Callable, derivative_fn: Callable) -> Callable
 
     @f.defjvp
     def _jvp(primals, tangents):
-        return value_fn(*primals), jax.jvp(derivative_fn, primals, tangents)[1]
+        out = value_fn(*primals)
+        tan = jax.jvp(derivative_fn, primals, tangents)[1]
+        # per joint (``Joints``), an entry may be shared by the rollouts in one form and per
+        # rollout in the other: the tangent takes the value's shape
+        fit = lambda v, t: jnp.broadcast_to(t, jnp.shape(v)).astype(jnp.result_type(v))
+        return out, jax.tree_util.tree_map(fit, out, tan)
 
     return f
 
