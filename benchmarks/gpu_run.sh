@@ -14,6 +14,9 @@
 #          GRAD_LOOP=auto|rolled|unrolled; GRAD_PERIODS, default 10)
 #   mc     `smrlc sweep` of data/sweeps/rtz_circle_mc.toml (every disturbance of the file) at
 #          MC_SAMPLES (default 262144) with --backend fused, then xla, in one process each
+#   fgrad  the tuning loss's value and gradient through the fused kernel against its forward and
+#          XLA's forward and reverse modes (benchmarks/bench_fused_grad.py; FGRAD_MODES,
+#          FGRAD_BATCH default 16384, FGRAD_XLA_BATCH default 4096, FGRAD_TIMEOUT)
 #   tests  tests/test_sim.py and tests/test_fused.py on the GPU (TESTS=... to choose)
 # Example: STEPS="fused mjx" WHEELS=results/whl312 bash benchmarks/gpu_run.sh
 set -u
@@ -89,6 +92,14 @@ if has grad; then
       --out "$OUT/bench_grad_gpu_b$gb.json" > "$OUT/bench_grad_b$gb.log" 2>&1
     echo "rc=$?"; tail -n 6 "$OUT/bench_grad_b$gb.log"
   done
+fi
+if has fgrad; then
+  stamp fgrad
+  timeout "${FGRAD_TIMEOUT:-500}" python -m benchmarks.bench_fused_grad --json \
+    --modes "${FGRAD_MODES:-check,fused_forward,fused,forward,xla_forward,reverse}" \
+    --batch "${FGRAD_BATCH:-16384}" --xla-batch "${FGRAD_XLA_BATCH:-4096}" --repeats "${FGRAD_REPEATS:-2}" \
+    > "$OUT/bench_fused_grad.json" 2> "$OUT/bench_fused_grad.log"
+  echo "rc=$?"; grep -v '"grad_' "$OUT/bench_fused_grad.log" | tail -n 20 | cut -c1-900
 fi
 if has tests; then
   stamp tests
