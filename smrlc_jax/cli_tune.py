@@ -848,6 +848,15 @@ def _run(args, where: dict) -> int:
     backend_choice(
         problem.batch_experiment, problem.batch.disturbance, problem.batch.size, args.backend
     )  # fmt: skip  (refuses an unsupported --backend fused: exit 2)
+    if problem.gradient_mode == "fused" and problem.loss.uses_simulation:
+        from smrlc_jax import limits
+
+        try:
+            limits.check_fused_gradient(
+                problem.train_exp, problem.batch.size, problem.loss.simulated.torque_stats
+            )
+        except limits.TooLarge as err:
+            raise UsageError(str(err)) from None
     if resume is not None:
         split = problem.sample_split()
         _check_devices(out, resume, len(split[0].devices) if split else 1)

@@ -238,3 +238,59 @@ def check_sweep(exp, samples: int, points: int) -> None:
         f"available (MemAvailable); give at most --samples {fit} (or fewer grid points or "
         "periods)"
     )
+
+
+def device_bytes() -> int | None:
+    """Free memory of JAX's first device: its allocator's limit less what is in use (GPU), else
+    the host's available memory (CPU)."""
+    import jax
+
+    dev = jax.local_devices()[0]
+    if dev.platform != "cpu":
+        try:
+            stats = dev.memory_stats() or {}
+            if "bytes_limit" in stats:
+                return int(stats["bytes_limit"]) - int(stats.get("bytes_in_use", 0))
+        except Exception:  # noqa: BLE001 - a backend without memory statistics
+            return None
+    return available_bytes()
+
+
+FUSED_GRADIENT_COPIES = 2
+"""Copies of the forward kernel's outputs (metrics, coefficients) the reverse pass holds at once:
+the outputs and their cotangents."""
+
+
+def fused_gradient(exp, batch: int, torque_stats: bool, block_size: int = 128) -> tuple[int, int]:
+    """(device bytes, bytes per rollout) of a value and gradient through the fused kernel: the
+    reverse pass's checkpoints, replay buffers and stores (``fused_adjoint.memory_per_rollout``)
+    and the forward's outputs with their cotangents, for the batch padded to the block size."""
+    from smrlc_jax.fused_adjoint import memory_per_rollout
+
+    from smrlc_jax.control.learning import tables
+
+    n = exp.plant.n_dof
+    M = tables(exp.learning, exp.T, exp.dt, exp.a)[0].shape[1] if exp.controller == "smrlc" else 1
+    rows = 4 * n + 1 + (2 * n if torque_stats else 0)
+    outputs = exp.periods * rows + n * M + 2 * n
+    per = (memory_per_rollout(exp, torque_stats) + FUSED_GRADIENT_COPIES * outputs) * _itemsize(
+        exp.dtype
+    )
+    padded = -(-batch // block_size) * block_size
+    return BASE_BYTES + per * padded, per
+
+
+def check_fused_gradient(exp, batch: int, torque_stats: bool) -> None:
+    """Raise ``TooLarge`` when the fused gradient of ``batch`` rollouts cannot fit in
+    ``MEMORY_FRACTION`` of the device's free memory, with the training batch that fits."""
+    need, per = fused_gradient(exp, batch, torque_stats)
+    avail = device_bytes()
+    if avail is None or need <= MEMORY_FRACTION * avail:
+        return
+    fit = max(0, math.floor((MEMORY_FRACTION * avail - BASE_BYTES) / per))
+    raise TooLarge(
+        f"the gradient through the fused kernel of {batch} samples × {exp.periods} periods needs "
+        f"about {format_bytes(need)} of device memory ({format_bytes(per)} per sample: "
+        f"checkpoints per period and replay buffers), and {format_bytes(avail)} are free; give "
+        f"at most [tune.batch].train = {fit} (or fewer train_periods, or gradient = 'forward')"
+    )

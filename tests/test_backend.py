@@ -71,24 +71,33 @@ def test_sweep_samples_agree_across_backends_chunks_and_devices(tiny):
 
 
 @pytest.mark.slow
-def test_tune_forward_evaluations_on_the_fused_backend(tmp_path):
-    """`smrlc tune --backend fused`: the held-out and random-search evaluations run on the kernel
-    (recorded in summary.json), the gradient on XLA, and the results equal --backend xla's to
-    the float32 spread."""
+def test_tune_on_the_fused_backend_gives_the_xla_history(tmp_path):
+    """`smrlc tune --backend fused`: the gradient (reverse mode through the kernel) and the
+    held-out and random-search evaluations run on the kernel (recorded in summary.json), and the
+    history and the results equal --backend xla's to float32 rounding (the loop's float32
+    spread: XLA and the kernel round differently)."""
     import json
 
     from smrlc_jax.cli import main
     from tests.test_tune import _tiny_tuning
 
     cfg, _ = _tiny_tuning(tmp_path, steps=2)
-    out = {}
+    out, hist = {}, {}
     for be in ("fused", "xla"):
         args = ["tune", "--config", str(cfg), "--out", str(tmp_path / be), "--quiet"]
         assert main([*args, "--backend", be]) == 0
         out[be] = json.loads((tmp_path / be / "summary.json").read_text())
+        hist[be] = json.loads((tmp_path / be / "history.json").read_text())
     assert out["fused"]["forward_backend"]["backend"] == "fused"
-    assert out["fused"]["forward_backend"]["gradient"] == "xla"
+    assert out["fused"]["forward_backend"]["gradient"] == "fused"
+    assert out["fused"]["gradient_mode"] == "fused"
     assert out["xla"]["forward_backend"]["backend"] == "xla"
+    assert out["xla"]["gradient_mode"] == "reverse"
+    assert len(hist["fused"]) == len(hist["xla"]) == 2
+    for a, b in zip(hist["fused"], hist["xla"], strict=True):
+        assert a["accepted"] == b["accepted"]
+        assert a["loss"] == pytest.approx(b["loss"], rel=1e-3)
+        assert a["grad_norm"] == pytest.approx(b["grad_norm"], rel=1e-2)
     f, x = out["fused"]["evaluations"], out["xla"]["evaluations"]
     for split in f:
         for k in ("before", "after"):

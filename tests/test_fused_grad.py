@@ -154,10 +154,6 @@ def _check_x64(plant, disturbed, specs):
         _assert_same_gradient(fused[name][1], xla[name][1], GRAD_RTOL_F64)
 
 
-def test_fused_gradient_equals_xla_rtz_disturbed_torque_penalties():
-    _check("rtz", True, ["torque"])
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("plant", ["rtz", "planar2"])
 @pytest.mark.parametrize("disturbed", [False, True])
@@ -165,6 +161,7 @@ def test_fused_gradient_equals_xla_every_loss(plant, disturbed):
     _check(plant, disturbed, ["rms", "cvar", "torque"])
 
 
+@pytest.mark.slow
 def test_fused_gradient_equals_central_differences():
     """∇L · v of the kernel's reverse mode against (L(g + hv) − L(g − hv)) / 2h of the kernel's
     forward, in three directions of the gains (relative steps)."""
@@ -200,3 +197,59 @@ def test_dense_learning_layouts_are_refused_with_the_reason():
     # the checkpoints grow with the periods, the replay buffers do not
     one, two = memory_per_rollout(exp), memory_per_rollout(dataclasses.replace(exp, periods=4))
     assert two - one == 2 * (7 * 3 + 3 * 10)  # 2 more periods × (carry + the store)
+
+
+def test_tune_with_the_fused_gradient_gives_the_xla_history():
+    """``tune.tune`` with gradient 'fused' (the kernel's reverse mode) against 'reverse' (XLA):
+    the same losses, gradient norms and accepted steps, float64, with the surrogate, a CVaR and
+    the torque penalties."""
+    from smrlc_jax.disturbance import spec_from_dict
+
+    with jax.enable_x64(True):
+        cfg, exp = _experiment("rtz")
+        spec = spec_from_dict(
+            {"plant": {"b": {"dist": "lognormal", "median": 1.0, "sigma": 0.2}}},
+            plant=exp.plant,
+            horizon=exp.periods * exp.T,
+        )
+        exp = dataclasses.replace(exp, reaching="sign")
+        bexp, batch = tune.make_batch(
+            exp, cfg.plant_params, cfg.nominal_params, spec, n_samples=3, seed=0
+        )
+        param = tune.make_parametrization(cfg.gains, ["Lambda", "K", "Q", "K_L"])
+        sim = dataclasses.replace(LOSSES["torque"], reduce="cvar", alpha=0.5)
+        loss = tune.Loss("simulated", simulated=sim)
+        runs = {}
+        for gradient in ("fused", "reverse"):
+            problem = tune.Problem(
+                exp, cfg.gains, param, loss, tune.Surrogate(), batch, bexp, gradient=gradient
+            )
+            assert problem.gradient_mode == gradient and problem.uses_surrogate
+            runs[gradient] = tune.tune(problem, tune.OptimizerSpec(), steps=3, select_every=None)
+    f, x = runs["fused"].history, runs["reverse"].history
+    assert len(f) == len(x) == 3
+    for a, b in zip(f, x, strict=True):
+        assert a["accepted"] == b["accepted"]
+        np.testing.assert_allclose(a["loss"], b["loss"], rtol=1e-9)
+        np.testing.assert_allclose(a["grad_norm"], b["grad_norm"], rtol=1e-8)
+
+
+def test_tune_refuses_a_fused_gradient_that_cannot_fit(tmp_path, monkeypatch, capsys):
+    """Before any simulation: exit 2, the estimate, and the training batch that fits."""
+    from smrlc_jax import limits
+    from smrlc_jax.cli import main
+    from tests.test_tune import _tiny_tuning
+
+    cfg, _ = _tiny_tuning(tmp_path, steps=1)
+    _, per = limits.fused_gradient(small_config().experiment, 2, False)
+    monkeypatch.setattr(limits, "device_bytes", lambda: limits.BASE_BYTES)
+    args = ["tune", "--config", str(cfg), "--out", str(tmp_path / "o"), "--backend", "fused"]
+    assert main([*args, "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "fused kernel of 2 samples" in err and "[tune.batch].train = 0" in err, err
+    assert not (tmp_path / "o" / "summary.json").exists()
+    # with room for one sample more than the batch, it is the suggestion
+    room = int((limits.BASE_BYTES + 3 * per) / limits.MEMORY_FRACTION) + 1
+    monkeypatch.setattr(limits, "device_bytes", lambda: room)
+    with pytest.raises(limits.TooLarge, match=r"train = 3 "):
+        limits.check_fused_gradient(small_config().experiment, 200, False)
