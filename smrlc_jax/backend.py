@@ -1,7 +1,7 @@
 """One entry point for a batch of closed-loop runs, on either backend (as MJX's ``impl``).
 
 ``xla``: ``jax.vmap`` of ``smrlc_jax.sim.simulate`` (every plant, traces, gradients).
-``fused``: the Pallas kernel of ``smrlc_jax.fused`` (closed-form plants, forward only; on a
+``fused``: the Pallas kernel of ``smrlc_jax.fused`` (plants written per joint, reverse mode too; on a
 GPU, several times the XLA path's throughput; interpret mode elsewhere, for tests).
 ``auto``: the fused kernel on a GPU when the experiment is supported and the batch is at least
 ``FUSED_MIN_BATCH``, XLA otherwise. Both run the same step functions (``smrlc_jax.step``) and

@@ -434,8 +434,8 @@ def setup_from_dict(raw: dict, *, base_dir, name: str, steps=None, path=None) ->
 
 
 def _backend_record(problem) -> dict:
-    """Which backend the forward evaluations of the training batch ran on, and why (the
-    gradient runs on XLA: the fused kernel is forward only)."""
+    """Which backend the forward evaluations of the training batch ran on, and why, and where
+    the gradient ran ('fused': reverse mode through the kernel; 'xla')."""
     from smrlc_jax.backend import choose
 
     c = choose(problem.batch_experiment, problem.batch.disturbance, problem.batch.size,

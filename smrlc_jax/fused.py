@@ -17,7 +17,8 @@ What leaves the registers:
   disturbance's harmonics), shared by the batch: read as scalars per step;
 - the per-period metrics: stored once per period.
 
-In-loop noise is drawn in the kernel from the counter-based generator of ``smrlc_jax.noise``,
+Differentiable in reverse mode (``kernel_outputs`` is a ``jax.custom_vjp``; the adjoint kernel is
+``smrlc_jax.fused_adjoint``). In-loop noise is drawn in the kernel from the counter-based generator of ``smrlc_jax.noise``,
 the same numbers the XLA driver draws. Backends: Triton on a GPU (``pl.pallas_call``), Pallas'
 interpret mode elsewhere (CPU tests). ``check_supported`` names what is not here.
 """
@@ -97,7 +98,8 @@ def check_supported(
     controller, reaching law, learning law (banded or dense) and robust
     option; the one-sample delay; both integrators with any substeps; torque limits; every
     disturbance and sensor model of ``smrlc_jax.disturbance`` (at most ``MAX_STEPS`` torque
-    steps); float32 and float64. Not supported: MJX plants, traces; gradients (forward only).
+    steps); float32 and float64. Not supported: MJX plants, traces. Reverse mode: through
+    ``smrlc_jax.fused_adjoint`` (banded learning layouts; ``unsupported_gradient``).
     """
     problems = unsupported(exp, disturbance)
     if not (isinstance(block_size, int) and block_size >= 1 and block_size & (block_size - 1) == 0):
