@@ -335,6 +335,9 @@ def compute(args) -> dict:
             "self-consistent only when the ball ‖e‖ ≤ ultimate_bound lies inside it",
         }
     report["box_check"] = box_check
+    from smrlc_jax.sampled import sampled_loop
+
+    report["sampled_loop"] = sampled_loop(exp, gains, cfg.plant_params, cfg.nominal_params).report()
     return report
 
 
@@ -415,7 +418,28 @@ def format_human(rep: dict) -> str:
         )
     )
     lines.append(f"note: {rep['note']}")
+    lines.append(format_sampled(rep["sampled_loop"], rep["ultimate_bound"] is not None))
     return "\n".join(lines)
+
+
+def format_sampled(sl: dict, has_bound: bool) -> str:
+    """The sampled loop's verdict in words (``smrlc_jax.sampled``)."""
+    rho = sl["spectral_radius"]
+    log10 = sl["log10_spectral_radius"]
+    rho_txt = f"{rho:.4g}" if rho is not None else ("∞" if log10 is None else f"10^{log10:.4g}")
+    where = (
+        f"sampled loop at Δt = {sl['dt'] * 1e3:g} ms (as simulated: substeps, integrator, delay, "
+        f"torque limit; linearised along the reference, learning frozen at its target): "
+        f"spectral radius of the period map {rho_txt}"
+    )
+    if sl["stable"]:
+        return where + " < 1, stable"
+    return (
+        where
+        + " ≥ 1, UNSTABLE: the loop as sampled diverges from the reference at these gains"
+        + (", so the continuous-time bound above does not apply at this Δt" if has_bound else "")
+        + " (lower K, Λ or Q/δ, or sample faster)"
+    )
 
 
 def run(args) -> int:
