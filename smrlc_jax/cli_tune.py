@@ -536,14 +536,19 @@ def _bound_report(setup: Setup, gains) -> dict:
     reads the same constants from tuned.toml's [bound] table and prints the same number."""
     from smrlc_jax import bound_inputs
 
+    from smrlc_jax.sampled import sampled_loop
+
     exp = setup.cfg.experiment
-    return bound_inputs.evaluate(
+    rep = bound_inputs.evaluate(
         gains,
         setup.bound_constants,
         reaching=exp.reaching,
         joint_units=exp.plant.joint_units,
         sigma_s=setup.loss.bound.sigma_s,
     )
+    cfg = setup.cfg
+    rep["sampled_loop"] = sampled_loop(exp, gains, cfg.plant_params, cfg.nominal_params).report()
+    return rep
 
 
 def _per_period(ev) -> dict:
@@ -1042,6 +1047,13 @@ def _run(args, where: dict) -> int:
     )
     print(f"  from {bound_inputs.describe_inputs(summary['bound_after'])}")
     print(f"  `smrlc bound --config {out / 'tuned.toml'}` repeats it (its [bound] table)")
+    from smrlc_jax.cli_bound import format_sampled
+
+    after = summary["bound_after"]
+    print(
+        "  tuned gains' "
+        + format_sampled(after["sampled_loop"], after["ultimate_bound"] is not None)
+    )
     if "bound_note" in summary:
         print(f"  note: {summary['bound_note']}")
     print(f"wrote {out}/: {', '.join(summary['files'])} in {summary['wall_s']['total']:.0f} s")

@@ -439,6 +439,13 @@ def theorem_bound(cfg: SweepConfig, gains: Gains, lam: float | None = None) -> d
     )
     rep.update({k: c.value for k, c in consts.items()})
     rep["measure"] = "joint_error_norm (‖max_t|e_i|‖₂ over joints, rad and m mixed)"
+    from smrlc_jax.sampled import sampled_loop
+
+    base = cfg.base
+    rep["sampled_loop"] = {
+        **sampled_loop(exp, gains, base.plant_params, base.nominal_params).report(),
+        "plant": "the base experiment's (the grid's plant scales are not applied)",
+    }
     return rep
 
 

@@ -61,3 +61,17 @@ def test_jacobians_agree_with_central_differences():
         r_fd = sampled.spectral_radius_log10(*sampled.monodromy(J_fd))
     assert np.isfinite(r_ad)
     np.testing.assert_allclose(10.0**r_ad, 10.0**r_fd, rtol=FD_RTOL)
+
+
+def test_sweep_and_tune_bound_reports_carry_the_sampled_check():
+    from smrlc_jax import cli_tune, sweep
+
+    cfg = sweep.load("data/sweeps/rtz_circle_grid.toml")
+    rep = sweep.theorem_bound(cfg, cfg.base.gains)
+    assert (
+        rep["sampled_loop"]["stable"] is True
+        and rep["sampled_loop"]["dt"] == cfg.base.experiment.dt
+    )
+    setup = cli_tune.read_setup("tuning/configs/rtz_circle_robust.toml")
+    high = setup.cfg.gains._replace(K=10 * jnp.asarray(setup.cfg.gains.K))
+    assert cli_tune._bound_report(setup, high)["sampled_loop"]["stable"] is False
