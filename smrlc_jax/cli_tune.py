@@ -535,7 +535,6 @@ def _bound_report(setup: Setup, gains) -> dict:
     ``smrlc bound`` uses (``bound_inputs.evaluate``, float64): ``smrlc bound --config tuned.toml``
     reads the same constants from tuned.toml's [bound] table and prints the same number."""
     from smrlc_jax import bound_inputs
-
     from smrlc_jax.sampled import sampled_loop
 
     exp = setup.cfg.experiment
