@@ -59,7 +59,8 @@ OUTPUTS = (
 TABLES = {
     "tune": {
         "experiment", "name", "loss", "steps", "train_periods", "gradient", "gains", "simulated",
-        "bound", "mix", "batch", "surrogate", "optimizer", "baseline",
+        "bound", "mix", "batch", "surrogate", "optimizer", "baseline", "sampled_stability",
+        "sampled_margin",
     },
     "tune.gains": {"free", "transform", "box"},
     "tune.simulated": {
@@ -322,7 +323,14 @@ def setup_from_dict(raw: dict, *, base_dir, name: str, steps=None, path=None) ->
         bound=bound,
         weight_simulated=_opt(m, "simulated", "tune.mix", 1.0, nonneg=True),
         weight_bound=_opt(m, "bound", "tune.mix", 1.0, nonneg=True),
+        sampled_stability=_opt(t, "sampled_stability", "tune", 0.0, nonneg=True),
+        sampled_margin=_opt(t, "sampled_margin", "tune", 0.1, nonneg=True),
     )
+    if not loss.sampled_margin < 1:
+        raise ConfigError(
+            f"[tune].sampled_margin = {loss.sampled_margin} must be below 1 (the loop must keep "
+            "a spectral radius ≤ 1 − margin)"
+        )
     if kind == "mix" and loss.weight_simulated == loss.weight_bound == 0:
         raise ConfigError("[tune.mix]: both weights are 0; the loss would be constant")
 

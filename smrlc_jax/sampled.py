@@ -159,3 +159,35 @@ def spectral_radius_log10(P, logs) -> float:
 
 
 _STATE = ("q", "qd", "e_prev", "xi", "u_prev")
+
+
+SQUARINGS = 6
+"""Squarings of the monodromy in ``log10_radius_estimate``: ‖Φ^(2^6)‖^(1/64) ≥ ρ(Φ), within
+a factor ‖·‖'s condition^(1/64) of it."""
+
+
+def log10_radius_estimate(Js):
+    """A differentiable upper estimate of log10 ρ(Φ) (no eigenvalues): log10 ‖Φ^m‖_F / m for
+    m = 2^SQUARINGS, by repeated squaring of the rescaled monodromy (Gelfand's formula)."""
+    P, logs = monodromy(Js)
+    log_scale = logs  # Φ = P · e^logs
+    for _ in range(SQUARINGS):
+        P = P @ P
+        s = jnp.max(jnp.abs(P))
+        s = jnp.where(jnp.isfinite(s) & (s > 0), s, 1.0)
+        P = P / jax.lax.stop_gradient(s) * (jax.lax.stop_gradient(s) / s)
+        log_scale = 2.0 * log_scale + jnp.log(s)
+    m = 2.0**SQUARINGS
+    return (jnp.log(jnp.linalg.norm(P)) + log_scale) / (m * jnp.log(10.0))
+
+
+def sampled_penalty(exp, gains, params, nominal, margin: float):
+    """max(0, log10 ρ̂ − log10(1 − margin))² with ρ̂ = ``log10_radius_estimate``: zero while the
+    sampled loop's spectral radius stays below 1 − margin (traceable, float64 inside)."""
+    with jax.enable_x64(True):
+        exp64 = dataclasses.replace(exp, dtype="float64")
+        cast = lambda tree: jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), tree)
+        nominal = params if nominal is None else nominal
+        Js = step_jacobians(exp64, cast(gains), cast(params), cast(nominal), *reference_inputs(exp))
+        over = log10_radius_estimate(Js) - np.log10(1.0 - margin)
+        return jnp.maximum(over, 0.0) ** 2

@@ -684,13 +684,20 @@ def _to_gains(param: Parametrization, theta: dict, base: Gains) -> Gains:
 
 @dataclass(frozen=True)
 class Loss:
-    """kind: ``simulated``, ``bound`` or ``mix`` (weight_simulated·L_sim + weight_bound·L_bound)."""
+    """kind: ``simulated``, ``bound`` or ``mix`` (weight_simulated·L_sim + weight_bound·L_bound).
+
+    sampled_stability: weight of the sampled-loop penalty (0: off), added to any kind:
+    max(0, log10 ρ̂ − log10(1 − sampled_margin))², ρ̂ the sampled loop's spectral radius at the
+    gains with the user's law (``smrlc_jax.sampled.sampled_penalty``, on the first training
+    sample's plant): zero while the loop as sampled is stable with that margin."""
 
     kind: str = "simulated"
     simulated: SimLoss = SimLoss()
     bound: BoundLoss = BoundLoss()
     weight_simulated: float = 1.0
     weight_bound: float = 1.0
+    sampled_stability: float = 0.0
+    sampled_margin: float = 0.1
 
     @property
     def uses_simulation(self) -> bool:
@@ -917,6 +924,18 @@ def loss_of_gains(
         v, a = _bound_loss_jit(loss.bound, gains, reaching)
         total = total + (loss.weight_bound if loss.kind == "mix" else 1.0) * v
         aux.update({"bound_loss": v, **a})
+    if loss.sampled_stability > 0:
+        from smrlc_jax.sampled import sampled_penalty
+
+        first = lambda tree: jax.tree_util.tree_map(lambda x: x[0], tree)
+        user = dataclasses.replace(exp, reaching=reaching)
+        v = sampled_penalty(
+            user, gains, first(batch.plant_params), first(batch.nominal_params),
+            loss.sampled_margin,
+        )  # fmt: skip
+        v = loss.sampled_stability * v.astype(jnp.result_type(total))
+        total = total + v
+        aux["sampled_stability"] = v
     return total, aux, obs
 
 

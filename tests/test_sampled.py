@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -75,3 +76,57 @@ def test_sweep_and_tune_bound_reports_carry_the_sampled_check():
     setup = cli_tune.read_setup("tuning/configs/rtz_circle_robust.toml")
     high = setup.cfg.gains._replace(K=10 * jnp.asarray(setup.cfg.gains.K))
     assert cli_tune._bound_report(setup, high)["sampled_loop"]["stable"] is False
+
+
+def test_tuning_penalty_is_zero_when_stable_and_its_gradient_matches_differences():
+    """``[tune].sampled_stability``: the penalty is 0 at the paper's gains and positive past the
+    edge of stability; its derivative (through the squared monodromy) equals central
+    differences there. Λ × 25 sits just past the edge (penalty ≈ 1): the spectral radius of
+    10 000 steps changes by orders of magnitude over a few per cent of a gain, so the
+    differences need a relative step of 1e-5 (1e-3 gives the wrong sign)."""
+    from smrlc_jax import tune
+
+    cfg = config.load(None, experiment={"periods": 1})
+    exp = cfg.experiment
+    pen = jax.jit(
+        lambda L: sampled.sampled_penalty(
+            exp, cfg.gains._replace(Lambda=L), cfg.plant_params, cfg.nominal_params, 0.1
+        )
+    )
+    assert float(pen(jnp.asarray(cfg.gains.Lambda, jnp.float32))) == 0.0
+    with jax.enable_x64(True):
+        L = 25 * jnp.asarray(cfg.gains.Lambda, jnp.float64)
+        assert 0.1 < float(pen(L)) < 100
+        g = np.asarray(jax.grad(pen)(L))
+        h = 1e-5
+        fd = np.zeros(3)
+        for j in range(3):
+            d = jnp.zeros(3).at[j].set(h * L[j])
+            fd[j] = (float(pen(L + d)) - float(pen(L - d))) / (2 * h * float(L[j]))
+    assert abs(g[0]) > 0
+    np.testing.assert_allclose(g, fd, rtol=1e-3, atol=1e-4 * np.max(np.abs(g)))
+    # in a tuning loss: the term is reported and moves the value
+    base = tune.Loss("bound")
+    with_pen = dataclasses.replace(base, sampled_stability=2.0)
+    batch = tune.make_batch(exp, cfg.plant_params, cfg.nominal_params, None, n_samples=1, seed=0)[1]
+    high = cfg.gains._replace(K=10 * jnp.asarray(cfg.gains.K))
+    v0, _, _ = tune.loss_of_gains(base, exp, high, batch, reaching=exp.reaching)
+    v1, aux, _ = tune.loss_of_gains(with_pen, exp, high, batch, reaching=exp.reaching)
+    assert float(aux["sampled_stability"]) > 0
+    np.testing.assert_allclose(float(v1) - float(v0), float(aux["sampled_stability"]), rtol=1e-5)
+
+
+def test_tuning_config_reads_the_penalty_and_refuses_a_margin_of_one():
+    import pytest
+
+    from smrlc_jax import cli_tune
+    from smrlc_jax.validate import ConfigError
+
+    raw = config.read_toml("tuning/configs/rtz_circle_robust.toml")
+    here = Path("tuning/configs").resolve()
+    raw["tune"]["sampled_stability"] = 0.5
+    setup = cli_tune.setup_from_dict(raw, base_dir=here, name="t")
+    assert setup.loss.sampled_stability == 0.5 and setup.loss.sampled_margin == 0.1
+    raw["tune"]["sampled_margin"] = 1.0
+    with pytest.raises(ConfigError, match="sampled_margin = 1.0 must be below 1"):
+        cli_tune.setup_from_dict(raw, base_dir=here, name="t")
