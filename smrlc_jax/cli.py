@@ -358,6 +358,10 @@ PLUGINS: dict[str, tuple[str, str]] = {
         "smrlc_jax.cli_compare",
         "overlay simulate results' per-period errors and print their differences",
     ),
+    "export": (
+        "smrlc_jax.cli_export",
+        "the SMRLC controller of a config as JSON, CSV or C (gains, learning tables, coefficients)",
+    ),
 }
 """Subcommands defined in other modules: name -> (module with add_arguments(p) and run(args), help)."""
 
