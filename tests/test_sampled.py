@@ -11,6 +11,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from smrlc_jax import config, sampled
 from smrlc_jax.cli import main
@@ -78,13 +79,13 @@ def test_sweep_and_tune_bound_reports_carry_the_sampled_check():
     assert cli_tune._bound_report(setup, high)["sampled_loop"]["stable"] is False
 
 
+@pytest.mark.slow
 def test_tuning_penalty_is_zero_when_stable_and_its_gradient_matches_differences():
     """``[tune].sampled_stability``: the penalty is 0 at the paper's gains and positive past the
     edge of stability; its derivative (through the squared monodromy) equals central
     differences there. Λ × 25 sits just past the edge (penalty ≈ 1): the spectral radius of
     10 000 steps changes by orders of magnitude over a few per cent of a gain, so the
     differences need a relative step of 1e-5 (1e-3 gives the wrong sign)."""
-    from smrlc_jax import tune
 
     cfg = config.load(None, experiment={"periods": 1})
     exp = cfg.experiment
@@ -105,7 +106,14 @@ def test_tuning_penalty_is_zero_when_stable_and_its_gradient_matches_differences
             fd[j] = (float(pen(L + d)) - float(pen(L - d))) / (2 * h * float(L[j]))
     assert abs(g[0]) > 0
     np.testing.assert_allclose(g, fd, rtol=1e-3, atol=1e-4 * np.max(np.abs(g)))
-    # in a tuning loss: the term is reported and moves the value
+
+
+def test_tuning_penalty_enters_the_loss_past_the_edge():
+    """In a tuning loss the term is reported and moves the value, at 10× K (unstable)."""
+    from smrlc_jax import tune
+
+    cfg = config.load(None, experiment={"periods": 1})
+    exp = cfg.experiment
     base = tune.Loss("bound")
     with_pen = dataclasses.replace(base, sampled_stability=2.0)
     batch = tune.make_batch(exp, cfg.plant_params, cfg.nominal_params, None, n_samples=1, seed=0)[1]
@@ -117,8 +125,6 @@ def test_tuning_penalty_is_zero_when_stable_and_its_gradient_matches_differences
 
 
 def test_tuning_config_reads_the_penalty_and_refuses_a_margin_of_one():
-    import pytest
-
     from smrlc_jax import cli_tune
     from smrlc_jax.validate import ConfigError
 
