@@ -37,7 +37,7 @@ LOSSES = {
         torque_rms=0.3,
         chattering=0.2,
         saturation=1.0,
-        torque_limit=(0.5, 0.5, 0.5),
+        torque_limit=0.5,  # per joint (validate broadcasts it)
     ),
 }
 
@@ -100,8 +100,8 @@ def _pull(pullback, ct):
     return pullback(ct)
 
 
-def _loss(spec):
-    spec = spec.validate(3, 2)
+def _loss(spec, n_dof: int = 3):
+    spec = spec.validate(n_dof, 2)
 
     def loss(vals, diverged):
         metrics, u_rms, du_rms = vals
@@ -120,7 +120,7 @@ def _grads(exp, gains, batch, backend, specs):
         assert not np.any(np.asarray(diverged))
         out = {}
         for name in specs:
-            loss = _loss(LOSSES[name])
+            loss = _loss(LOSSES[name], exp.plant.n_dof)
             value, ct = jax.value_and_grad(loss)(vals, diverged)
             out[name] = (float(value), jax.tree_util.tree_map(np.asarray, _pull(pullback, ct)))
         return out
@@ -166,7 +166,7 @@ def test_fused_gradient_equals_central_differences():
     """∇L · v of the kernel's reverse mode against (L(g + hv) − L(g − hv)) / 2h of the kernel's
     forward, in three directions of the gains (relative steps)."""
     cfg, exp = _experiment("planar2")
-    loss = _loss(LOSSES["cvar"])
+    loss = _loss(LOSSES["cvar"], exp.plant.n_dof)
     with jax.enable_x64(True):
         batch = _batch(cfg, exp, True)
         gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), cfg.gains)
