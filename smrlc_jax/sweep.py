@@ -400,18 +400,17 @@ def joint_error_norm(batch: montecarlo.Batch) -> np.ndarray:
 
 
 def lambda_max_M(cfg: SweepConfig) -> float:
-    """``[bound].lambda_max_M``, or λ_max(M(q)) of the base true plant along the reference."""
+    """``[bound].lambda_max_M``, or λ_max(M(q)) of the base true plant along the reference (the
+    function ``smrlc bound`` fits it with: ``condition3.lambda_max_M_trajectory``)."""
     lam = (cfg.bound or {}).get("lambda_max_M")
     if lam is not None:
         return lam
+    from smrlc_jax import condition3
     from smrlc_jax import trajectory as traj
 
-    exp, params = cfg.base.experiment, cfg.base.plant_params
+    exp = cfg.base.experiment
     ref = traj.reference(exp.path, exp.plant, exp.dt)
-    with jax.enable_x64(True):  # eager: a few ops, faster than compiling them
-        M = jax.vmap(lambda q: exp.plant.mass_matrix(params, q))(ref.q)
-    # NumPy's eigvalsh: the same number as theorem.lambda_max_M without compiling an eigensolver.
-    return float(np.linalg.eigvalsh(np.asarray(M, np.float64)).max())
+    return condition3.lambda_max_M_trajectory(exp.plant, cfg.base.plant_params, ref)
 
 
 def theorem_bound(cfg: SweepConfig, gains: Gains, lam: float | None = None) -> dict | None:
