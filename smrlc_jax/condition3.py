@@ -69,10 +69,10 @@ import numpy as np
 
 from smrlc_jax import theorem
 from smrlc_jax import trajectory as traj
-from smrlc_jax.config import ConfigError
 from smrlc_jax.disturbance import Disturbance
 from smrlc_jax.gains import Gains
 from smrlc_jax.plants.base import Plant, matvec
+from smrlc_jax.validate import ConfigError
 
 DEFAULT_BOX = (5e-3, 5e-2, 5e-3)
 """Default half-widths of e (rad or m), ė (rad/s or m/s), ξ = ∫e dt (rad s or m s), every joint.

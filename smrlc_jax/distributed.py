@@ -35,8 +35,8 @@ from typing import TypeVar
 
 import numpy as np
 
-from smrlc_jax.config import ConfigError
 from smrlc_jax.results import OutputExistsError
+from smrlc_jax.validate import ConfigError
 
 ENV_COORDINATOR = "JAX_COORDINATOR_ADDRESS"
 ENV_NUM_PROCESSES = "JAX_NUM_PROCESSES"
