@@ -2,7 +2,8 @@
 
 Equality tests are exact (float32, bit for bit): a sample's result must not depend on how the
 batch is cut into chunks or spread over devices (``montecarlo.GROUP`` says how that is made
-to hold). The default group of 128 samples is used, so chunks are multiples of 128.
+to hold). The batches use groups of ``GROUP`` = 8 samples (the CPU default of 128 runs the same
+code at 16× the cost), so chunks are multiples of 8.
 """
 
 from __future__ import annotations
@@ -23,7 +24,8 @@ from smrlc_jax import xla_flags
 from smrlc_jax.sim import simulate_jit
 from tests.conftest import small_config
 
-N = 200  # two chunks of 128 (the second one padded), or one of 256
+GROUP = 8  # samples vmapped together (montecarlo.GROUP["cpu"] = 128: the same code, larger)
+N = 20  # three chunks of 8 (the last one padded), or one of 24
 SEED = 7
 SPEC = {
     "plant": {
@@ -53,7 +55,7 @@ from tests.test_montecarlo import setup
 from smrlc_jax import montecarlo as mc
 cfg, spec = setup()
 b = mc.run_batch(cfg.experiment, cfg.gains, cfg.plant_params, cfg.nominal_params, spec,
-                 n_samples={n}, seed={seed}, chunk=5)
+                 n_samples={n}, seed={seed}, chunk=5, group={group})
 np.savez({out!r}, *b.metrics, b.diverged, b.index, devices=jax.device_count())
 """
 
@@ -65,7 +67,7 @@ def setup():
 
 
 def _run(cfg, spec, **kw):
-    kw = {"n_samples": N, "seed": SEED} | kw
+    kw = {"n_samples": N, "seed": SEED, "group": GROUP} | kw
     return mc.run_batch(cfg.experiment, cfg.gains, cfg.plant_params, cfg.nominal_params, spec, **kw)
 
 
@@ -82,18 +84,18 @@ def setting():
 
 @pytest.fixture(scope="module")
 def chunked(setting):
-    """Chunks of 128 samples: two calls for 200 samples, the last one padded."""
+    """Chunks of 8 samples: three calls for 20 samples, the last one padded."""
     cfg, spec = setting
     calls = []
-    batch = _run(cfg, spec, chunk=128, on_chunk=lambda c, n, b: calls.append((c, n, b.index.size)))
+    batch = _run(cfg, spec, chunk=8, on_chunk=lambda c, n, b: calls.append((c, n, b.index.size)))
     return batch, calls
 
 
 def test_chunked_equals_unchunked(setting, chunked):
     cfg, spec = setting
     batch, calls = chunked
-    assert calls == [(0, 2, 128), (1, 2, 72)]
-    whole = _run(cfg, spec, chunk=N)  # one call of 256 (two groups)
+    assert calls == [(0, 3, 8), (1, 3, 8), (2, 3, 4)]
+    whole = _run(cfg, spec, chunk=N)  # one call of 24 (three groups)
     assert np.array_equal(whole.index, np.arange(N)) and np.array_equal(batch.index, np.arange(N))
     assert _same(batch, whole)
     assert np.all(np.isfinite(batch.metrics.max_abs_error)) and not batch.diverged.any()
@@ -105,7 +107,9 @@ def sharded(tmp_path_factory):
     start) so that it overlaps the other tests; the fixture returns (process, output path)."""
     out = tmp_path_factory.mktemp("sharded") / "sharded.npz"
     root = str(Path(__file__).resolve().parents[1])
-    code = _CHILD.format(root=root, n=N, seed=SEED, out=str(out), flag=xla_flags.status())
+    code = _CHILD.format(
+        root=root, n=N, seed=SEED, group=GROUP, out=str(out), flag=xla_flags.status()
+    )
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8")
     proc = subprocess.Popen(
         [sys.executable, "-c", textwrap.dedent(code)],
@@ -142,7 +146,7 @@ def test_zero_disturbance_gives_the_nominal_run(setting, chunked):
     """Every amplitude 0 (mismatch too): each sample is the configured experiment."""
     cfg, spec = setting
     zero = D.Amplitudes(*(0.0,) * len(D.Amplitudes._fields))
-    batch = _run(cfg, spec, chunk=128, amplitudes=zero)
+    batch = _run(cfg, spec, chunk=8, amplitudes=zero)  # the program of `chunked`
     exp = cfg.experiment
     nominal = simulate_jit(exp, cfg.gains, cfg.plant_params, cfg.nominal_params, None, None)
     # The zero amplitudes add exactly nothing, but the batched program rounds differently from
@@ -216,19 +220,21 @@ def test_held_noise_and_quantization_draws(setting):
 def test_diverged_samples_are_flagged(setting):
     """Huge steps throw every robot off the path: flags set, no error raised."""
     cfg, spec = setting
-    batch = _run(cfg, spec, chunk=128, amplitudes=D.Amplitudes(steps=1e7))
+    batch = _run(cfg, spec, chunk=8, amplitudes=D.Amplitudes(steps=1e7))
     assert batch.diverged.all()
 
 
 def test_chunk_derived_from_memory(setting, chunked, monkeypatch):
     """Without a chunk: as many samples as ``default_chunk`` allows, fewer when XLA's memory
-    estimate of the program exceeds the free memory (here: none free, one group left)."""
+    estimate of the program exceeds the free memory (here: none free, one group left). With
+    GROUP: the programs of `chunked` (one group) and of the whole batch (three groups)."""
     cfg, spec = setting
     make = lambda: mc.make_runner(
-        cfg.experiment, spec, cfg.gains, cfg.plant_params, cfg.nominal_params, n_samples=N
-    )
-    unit = mc.GROUP["cpu"] * jax.device_count()
-    assert make().chunk == -(-mc.default_chunk(N) // unit) * unit  # 256 on one device
+        cfg.experiment, spec, cfg.gains, cfg.plant_params, cfg.nominal_params, n_samples=N,
+        group=GROUP,
+    )  # fmt: skip
+    unit = GROUP * jax.device_count()
+    assert make().chunk == -(-mc.default_chunk(N) // unit) * unit  # 24 on one device
     monkeypatch.setattr(mc, "free_memory_bytes", lambda device: 0)
     assert make().chunk == unit
 

@@ -92,8 +92,13 @@ def test_matches_numpy_reference_float64(controller, law, extra):
 
 
 def test_jit_equals_no_jit():
-    """One 1 s period at 500 Hz (500 steps), compiled and run op by op."""
-    tiny = small_config(experiment={"periods": 1}, trajectory={"T": 1.0, "v_max": 0.8})
+    """One 0.25 s period at 500 Hz (125 steps, 10 shape functions of span 0.1 s, so learning
+    acts), compiled and run op by op (op by op costs ~0.1 s per step: kept short)."""
+    tiny = small_config(
+        experiment={"periods": 1},
+        trajectory={"T": 0.25, "v_max": 3.2},
+        learning={"N": 10, "kernel_span": 0.1, "kernel_slope": 20.0},
+    )
     r1 = _run(tiny)
     with jax.disable_jit():
         r2 = simulate(tiny.experiment, tiny.gains, tiny.plant_params, tiny.nominal_params)
