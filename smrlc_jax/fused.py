@@ -57,8 +57,8 @@ class FusedOptions(NamedTuple):
     interpret: bool = False
     band_unroll: int = 0  # bands of at most this many coefficients are written out, else a loop
     # the a − 1 steps between learning instants as a loop (False, the default: two steps of code
-    # instead of a, and 1.11-1.18× faster on an H200 for every model, benchmarks/RESULTS.md)
-    # or written out (True)
+    # instead of a, and faster on a GPU for every model measured, benchmarks/RESULTS.md) or
+    # written out (True)
     unroll_inner: bool = False
     debug: bool = False  # pallas_call(debug=True): print the kernel jaxpr and the Triton IR
 

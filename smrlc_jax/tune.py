@@ -296,12 +296,9 @@ class Observation(NamedTuple):
 
 
 # Samples per vmapped group in the gradient (``objective``) on the CPU: the reverse pass of one
-# vmap over a large batch runs out of cache (batch 512: 1.9× slower than 8 groups of 64 run one
-# after the other; the forward is fastest fully batched), and XLA's CPU code for vmaps of 16 or
-# 32 rollouts runs slower than for 8 (tuning-loss gradient, 10 periods: batch 16 0.30 s in groups
-# of 8 against 0.50 s in one vmap; batch 64 1.21 s against 2.0 s in groups of 16 and 1.26 s in
-# one group of 64; batch 256 4.83 s against 5.10 s in groups of 64). Accelerators want the whole
-# batch at once. benchmarks/RESULTS.md, "Gradient".
+# vmap over a large batch runs out of cache, and XLA's CPU code for vmaps of 16 or 32 rollouts is
+# slower than for 8; accelerators want the whole batch at once (measured: benchmarks/RESULTS.md,
+# "Gradient").
 GRADIENT_GROUP_CPU = 8
 
 
@@ -312,14 +309,10 @@ def _on_cpu(backend: str | None) -> bool:
 GRADIENT_MODES = ("auto",) + derivatives.MODES + ("fused",)
 """'reverse' and 'forward' differentiate the XLA program; 'fused' is reverse mode through the fused
 kernel (``smrlc_jax.fused_adjoint``); 'auto' picks (``Problem.gradient_mode``)."""
-# 'auto' takes forward mode on accelerators up to this many free gain entries. Tuning-loss
-# gradient, 10 periods, batch 4096 (benchmarks/RESULTS.md, "Gradient"): forward mode over the
-# 15 entries 6.5× its forward on an H200 (5.35 s against 0.83 s); reverse mode 26× its forward
-# on an H100 (23.5 s against the same 0.83 s), measured before the derivative rules of
-# plants/base.py and not since. Forward mode's cost grows with the entries, reverse mode's does
-# not. 32 is a judgement, not a measurement: only 15 entries were timed; linear growth from
-# 6.5× at 15 would put 32 entries near 13×, still under the reverse mode's 26×. On the CPU
-# reverse mode wins (5.5-6× against 16.8× for 15 entries).
+# 'auto' takes forward mode on accelerators up to this many free gain entries (forward mode's
+# cost grows with the entries, reverse mode's does not; on the CPU reverse mode wins). The
+# measurements behind it, for 15 entries only, are in benchmarks/RESULTS.md ("Gradient"); 32 is
+# an extrapolation from them, not a measurement.
 FORWARD_MODE_MAX_ENTRIES = 32
 
 
@@ -346,10 +339,9 @@ def gradient_group(backend: str | None = None) -> int | None:
 
 
 # Samples per vmapped group in forward-only evaluations (``evaluate``, the surrogate's candidate
-# selection, ``random_search``) on the CPU. XLA's CPU code for one vmap of 16 or 32 rollouts is
-# slow: the 2-period circle forward (batch: one vmap / groups of 8, ms) 16: 35.1 / 17.6,
-# 32: 36.4 / 31.5, 64: 53.9 / 55.3, 128: 92.4 / 110, 256: 171 / 208 (benchmarks/bench_groups.py,
-# benchmarks/RESULTS.md); so groups of 8 between 9 and 63 samples, one vmap otherwise.
+# selection, ``random_search``) on the CPU: XLA's CPU code for one vmap of 16 or 32 rollouts is
+# slow, so groups of 8 between 9 and 63 samples, one vmap otherwise (benchmarks/bench_groups.py,
+# benchmarks/RESULTS.md).
 FORWARD_GROUP_CPU = 8
 
 

@@ -98,8 +98,8 @@ def with_derivatives_of(value_fn: Callable, derivative_fn: Callable) -> Callable
 
     The plants' C(q, q̇) q̇ + G(q) uses it: values from the Christoffel matrix times q̇ (the
     rounding every result so far was computed with, bit for bit the same on any number of
-    devices), derivatives from the closed-form vector, without the 3 × 3 matrix's transposes (R-θ-Z
-    tuning-loss gradient, batch 64, 10 periods: 1.74 s → 1.13-1.34 s; benchmarks/RESULTS.md).
+    devices), derivatives from the closed-form vector, without the 3 × 3 matrix's transposes (a
+    faster reverse pass: benchmarks/RESULTS.md).
     """
     f = jax.custom_jvp(value_fn)
 
