@@ -32,10 +32,9 @@ import jax.numpy as jnp
 import numpy as np
 
 SAMPLES_PER_DEVICE_MIN = 8
-"""Fewest samples a device is given. 2-core CPU, the tuning-loss gradient over 10 periods
-(benchmarks/bench_split.py; benchmarks/RESULTS.md, "The tuning samples over the CPU's two
-cores"): batch 8 as 4 + 4 only 1.19× faster than on one device, its forward 0.96×; batch 16 as
-8 + 8 1.88× and 1.74×."""
+"""Fewest samples a device is given: below it a split barely pays (the tuning-loss gradient on
+the 2-core CPU, benchmarks/bench_split.py; benchmarks/RESULTS.md, "The tuning samples over the
+CPU's two cores")."""
 
 
 @dataclass(frozen=True)

@@ -47,10 +47,8 @@ def default_remat(plant: Plant) -> str:
     """What ``remat=True`` checkpoints. Analytic plants: every period and every learning step
     (one stored state per learning step of the period being differentiated, one per period:
     memory flat in the number of periods); the fastest sublinear choice measured with the CPU
-    small-loop flag (smrlc_jax/xla_flags.py): R-θ-Z tuning-loss gradient 5.6× the forward at
-    batch 64 (XLA temp 4 MiB at 2 to 20 periods) against 6.1× for period+block, 4.3× at batch 1.
-    MJX plants (their own q̈): every period and every block, as measured before
-    (benchmarks/bench_grad.py, benchmarks/RESULTS.md "Gradient")."""
+    small-loop flag (smrlc_jax/xla_flags.py). MJX plants (their own q̈): every period and every
+    block. Measurements: benchmarks/bench_grad.py, benchmarks/RESULTS.md "Gradient"."""
     return "period+block" if plant.acceleration_fn is not None else "period+learning"
 
 

@@ -1,13 +1,13 @@
-"""One process-wide XLA setting that makes the CPU loops ~1.2-3× faster: set on import.
+"""One process-wide XLA setting that makes the CPU loops faster: set on import.
 
 XLA's CPU runtime runs a compiled program as a sequence of "thunks", one per fused kernel,
 each launched at a cost of ~0.1 µs. The closed loop's inner step is tens of tiny kernels on
 (batch × joints) floats, so at small batch the launches are most of the time. XLA compiles a
 ``while`` loop whose cost analysis says it touches fewer than
 ``xla_cpu_small_while_loop_byte_threshold`` bytes (1024 by default) into one function instead
-(no per-kernel launch). Raising the threshold so that every loop qualifies made, on the 2-core
-CPU of benchmarks/RESULTS.md ("XLA's small-loop threshold on the CPU"): a single rollout 3.1×
-faster, batch 64 1.5×, batch 1024 1.2×, batch 8192 1.06×, and the tuning loss's gradient 1.9×.
+(no per-kernel launch). Raising the threshold so that every loop qualifies speeds up single
+rollouts most, large batches least, and the tuning loss's gradient too (benchmarks/RESULTS.md,
+"XLA's small-loop threshold on the CPU").
 
 The threshold is an entry of ``DebugOptions.xla_backend_extra_options``, a map that JAX's
 per-program ``compiler_options`` cannot set; only ``XLA_FLAGS`` can, and XLA reads ``XLA_FLAGS``
