@@ -43,11 +43,20 @@ def _value(v) -> str:
     return json.dumps(v)
 
 
+SHORT = {
+    **SMALL,
+    "experiment": {"periods": 1},
+    "trajectory": {"T": 1.0, "v_max": 0.9},
+}
+"""conftest's small experiment cut to one period of 1 s (500 steps): the sweep computes whole
+groups of 128 samples per device (montecarlo.GROUP), however few are asked for."""
+
+
 def _sweep_toml() -> str:
-    """conftest's small experiment, 12 samples, a grid of two points (two chunks), three
-    light models (a fast compile)."""
+    """SHORT, 12 samples, a grid of two points (two chunks), three light models (a fast
+    compile)."""
     lines = ["[sweep]", 'experiment = "rtz_circle"', "samples = 12", "seed = 3"]
-    for sec, table in SMALL.items():
+    for sec, table in SHORT.items():
         lines.append(f"[overrides.{sec}]")
         lines += [f"{k} = {_value(v)}" for k, v in table.items()]
     lines += ["[grid]", "gains.K = [0.5, 1.0]", "[montecarlo]"]
