@@ -224,14 +224,22 @@ def sweep(exp, samples: int, points: int) -> tuple[float, float]:
     return BASE_BYTES + per_sample * samples, per_sample
 
 
+def _fit(need: float, per: float, avail: int | None) -> int | None:
+    """None when ``need`` fits in ``MEMORY_FRACTION`` of ``avail`` (or nothing is known), else
+    how many of the items costing ``per`` bytes each fit beside ``BASE_BYTES``."""
+    if avail is None or need <= MEMORY_FRACTION * avail:
+        return None
+    return max(0, math.floor((MEMORY_FRACTION * avail - BASE_BYTES) / per))
+
+
 def check_sweep(exp, samples: int, points: int) -> None:
     """Raise ``TooLarge`` when a sweep's results cannot fit in ``MEMORY_FRACTION`` of the
     available memory, with the --samples that fit."""
     need, per_sample = sweep(exp, samples, points)
     avail = available_bytes()
-    if avail is None or need <= MEMORY_FRACTION * avail:
+    fit = _fit(need, per_sample, avail)
+    if fit is None:
         return
-    fit = max(0, math.floor((MEMORY_FRACTION * avail - BASE_BYTES) / per_sample))
     raise TooLarge(
         f"{samples} samples × {points} grid point(s) of {exp.periods} periods need about "
         f"{format_bytes(need)} of memory for their results, and {format_bytes(avail)} are "
@@ -284,9 +292,9 @@ def check_fused_gradient(exp, batch: int, torque_stats: bool) -> None:
     ``MEMORY_FRACTION`` of the device's free memory, with the training batch that fits."""
     need, per = fused_gradient(exp, batch, torque_stats)
     avail = device_bytes()
-    if avail is None or need <= MEMORY_FRACTION * avail:
+    fit = _fit(need, per, avail)
+    if fit is None:
         return
-    fit = max(0, math.floor((MEMORY_FRACTION * avail - BASE_BYTES) / per))
     raise TooLarge(
         f"the gradient through the fused kernel of {batch} samples × {exp.periods} periods needs "
         f"about {format_bytes(need)} of device memory ({format_bytes(per)} per sample: "
