@@ -17,6 +17,8 @@
 #   fgrad  the tuning loss's value and gradient through the fused kernel against its forward and
 #          XLA's forward and reverse modes (benchmarks/bench_fused_grad.py; FGRAD_MODES,
 #          FGRAD_BATCH default 16384, FGRAD_XLA_BATCH default 4096, FGRAD_TIMEOUT)
+#   tune16k  end to end: `smrlc tune` of tuning/configs/rtz_circle_robust.toml with 16 384 training
+#          and 16 384 held-out robots, 40 steps and the random search (TUNE_TIMEOUT), timed
 #   tests  tests/test_sim.py and tests/test_fused.py on the GPU (TESTS=... to choose)
 # Example: STEPS="fused mjx" WHEELS=results/whl312 bash benchmarks/gpu_run.sh
 set -u
@@ -100,6 +102,20 @@ if has fgrad; then
     --batch "${FGRAD_BATCH:-16384}" --xla-batch "${FGRAD_XLA_BATCH:-4096}" --repeats "${FGRAD_REPEATS:-2}" \
     > "$OUT/bench_fused_grad.json" 2> "$OUT/bench_fused_grad.log"
   echo "rc=$?"; grep -v '"grad_' "$OUT/bench_fused_grad.log" | tail -n 20 | cut -c1-900
+fi
+if has tune16k; then
+  stamp tune16k
+  python - <<'PY'
+import re
+s = open("tuning/configs/rtz_circle_robust.toml").read()
+s = re.sub(r"(?m)^train = .*$", "train = 16384", s)
+s = re.sub(r"(?m)^heldout = .*$", "heldout = 16384", s)
+open("tuning/configs/_gpu_robust_16k.toml", "w").write(s)
+PY
+  /usr/bin/time -v timeout "${TUNE_TIMEOUT:-400}" python -m smrlc_jax tune --config tuning/configs/_gpu_robust_16k.toml \
+    --out /tmp/tune16k --force --quiet > "$OUT/tune16k.log" 2> "$OUT/tune16k.time"
+  echo "rc=$?"; tail -n 25 "$OUT/tune16k.log"; grep -E "Elapsed|Maximum resident" "$OUT/tune16k.time"
+  cp /tmp/tune16k/summary.json "$OUT/tune16k_summary.json" 2>/dev/null
 fi
 if has tests; then
   stamp tests
