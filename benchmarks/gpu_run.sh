@@ -112,9 +112,10 @@ s = re.sub(r"(?m)^train = .*$", "train = 16384", s)
 s = re.sub(r"(?m)^heldout = .*$", "heldout = 16384", s)
 open("tuning/configs/_gpu_robust_16k.toml", "w").write(s)
 PY
-  /usr/bin/time -v timeout "${TUNE_TIMEOUT:-400}" python -m smrlc_jax tune --config tuning/configs/_gpu_robust_16k.toml \
-    --out /tmp/tune16k --force --quiet > "$OUT/tune16k.log" 2> "$OUT/tune16k.time"
-  echo "rc=$?"; tail -n 25 "$OUT/tune16k.log"; grep -E "Elapsed|Maximum resident" "$OUT/tune16k.time"
+  t0=$SECONDS
+  timeout "${TUNE_TIMEOUT:-400}" python -m smrlc_jax tune --config tuning/configs/_gpu_robust_16k.toml \
+    --out /tmp/tune16k --force --quiet > "$OUT/tune16k.log" 2>&1
+  echo "rc=$? wall $((SECONDS - t0)) s"; tail -n 25 "$OUT/tune16k.log"
   cp /tmp/tune16k/summary.json "$OUT/tune16k_summary.json" 2>/dev/null
 fi
 if has tests; then
