@@ -2,9 +2,32 @@
 
 from __future__ import annotations
 
-import pytest
+import atexit
+import os
+import shutil
+import tempfile
 
-from smrlc_jax import config
+# A persistent JAX compilation cache for this test session, shared with the CLI subprocesses
+# that tests start (they inherit the environment): the same programs compiled by several
+# processes, or by several jax.jit objects of one process, are compiled once. Set before JAX is
+# imported (jax reads these at import); a directory given by the caller is used and kept.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _cache = tempfile.mkdtemp(prefix="smrlc-jax-test-cache-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
+    atexit.register(shutil.rmtree, _cache, ignore_errors=True)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+from smrlc_jax import config  # noqa: E402
+
+if os.environ["JAX_COMPILATION_CACHE_DIR"]:  # JAX_COMPILATION_CACHE_DIR= (empty): no cache
+    jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+    jax.config.update(
+        "jax_persistent_cache_min_compile_time_secs",
+        float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]),
+    )
 
 SMALL = {
     "experiment": {"periods": 3},

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import subprocess
 import sys
 import tomllib
@@ -126,7 +127,9 @@ def test_cli_records_are_bit_identical_in_and_across_processes(small_toml, tmp_p
     assert main([*args, "--out", str(b)]) == 0
     capsys.readouterr()
     cmd = [sys.executable, "-m", "smrlc_jax", *args, "--out", str(c)]
-    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
+    # a fresh compilation too: not the executable of the test session's cache (conftest.py)
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300, env=env)
     assert r.returncode == 0, r.stderr
     assert _per_period(a) == _per_period(b) == _per_period(c)
 

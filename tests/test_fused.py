@@ -337,8 +337,10 @@ def test_every_disturbance_float64(plant_name):
         _assert_close(res, ref, FUSED_F64_RTOL)
         scale = max(float(np.max(np.abs(ref.coeffs))), 1e-30)
         np.testing.assert_allclose(res.coeffs, ref.coeffs, rtol=0, atol=FUSED_F64_RTOL * scale)
-        # the disturbances act: the same runs without them differ by far more than the tolerance
-        quiet = simulate_fused(exp, cfg.gains, params, nominal, block_size=BLOCK)
+        # the disturbances act: the same runs with every one of them zero (the same compiled
+        # kernel, zeros for values) differ by far more than the tolerance
+        zero = jax.tree_util.tree_map(lambda x: np.zeros_like(np.asarray(x)), dist)
+        quiet = simulate_fused(exp, cfg.gains, params, nominal, zero, keys, block_size=BLOCK)
         assert np.max(
             np.abs(np.asarray(quiet.metrics.rms_error) - ref.metrics.rms_error)
         ) > 1e-3 * (np.max(ref.metrics.rms_error))

@@ -106,15 +106,15 @@ def test_cvar_is_the_mean_of_the_worst_fraction():
 TRACE = {"torque_rms": 1e-3, "torque_ref": (2.0, 10.0, 60.0)}
 MAX_CVAR = tune.SimLoss(error="max", reduce="cvar", alpha=0.5, last_periods=2, **TRACE)
 LOSSES = {
-    "simulated_mean_rms_saturation": tune.Loss(
+    "simulated_mean_rms_saturation_torque_chattering": tune.Loss(
         "simulated",
         simulated=tune.SimLoss(
-            joint_weights=(0.3, 1.0, 1.0), saturation=1.0, torque_limit=(1.0, 5.0, 40.0), **TRACE
+            joint_weights=(0.3, 1.0, 1.0),
+            saturation=1.0,
+            torque_limit=(1.0, 5.0, 40.0),
+            **{**TRACE, "torque_rms": 0.1},
+            chattering=5.0,
         ),
-    ),
-    "simulated_torque_chattering": tune.Loss(
-        "simulated",
-        simulated=tune.SimLoss(**{**TRACE, "torque_rms": 0.1}, chattering=5.0),
     ),
     "simulated_cvar_max": tune.Loss("simulated", simulated=MAX_CVAR),
     "bound": tune.Loss("bound"),
