@@ -162,6 +162,21 @@ def test_fused_gradient_equals_xla_every_loss(plant, disturbed):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("controller", ["smc", "pd"])
+def test_fused_gradient_equals_xla_without_learning(controller):
+    """The controllers without learning (the adjoint re-blocks their period into short blocks)."""
+    with jax.enable_x64(True):
+        cfg, exp = _experiment("rtz")
+        exp = dataclasses.replace(exp, controller=controller)
+        batch = _batch(cfg, exp, True)
+        gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), cfg.gains)
+        fused = _grads(exp, gains, batch, "fused", ["torque"])
+        xla = _grads(exp, gains, batch, "xla", ["torque"])
+    np.testing.assert_allclose(fused["torque"][0], xla["torque"][0], rtol=1e-10)
+    _assert_same_gradient(fused["torque"][1], xla["torque"][1], GRAD_RTOL_F64)
+
+
+@pytest.mark.slow
 def test_fused_gradient_equals_central_differences():
     """∇L · v of the kernel's reverse mode against (L(g + hv) − L(g − hv)) / 2h of the kernel's
     forward, in three directions of the gains (relative steps)."""
