@@ -148,14 +148,14 @@ def show_sensitivity(obj: dict) -> str:
 
 
 def show_sweep(summary: dict) -> str:
-    from smrlc_jax.cli_sweep import _table
+    from smrlc_jax.cli_sweep import format_summary
 
     head = (
         f"{summary.get('name', '?')}: {summary.get('samples', '?')} samples × "
         f"{summary.get('grid_points', len(summary['points']))} grid point(s) of "
         f"{summary.get('controller', '?')}, {summary.get('periods', '?')} periods"
     )
-    return "\n".join([head, _table(summary), _provenance_line(summary.get("provenance"))])
+    return "\n".join([head, format_summary(summary), _provenance_line(summary.get("provenance"))])
 
 
 def show_tune(summary: dict) -> str:

@@ -471,7 +471,7 @@ def _finish(
     if not args.no_plots:
         _plots(cfg, summary, batches, out)
     _clear_partial(out)
-    print(_table(summary))
+    print(format_summary(summary))
     print(f"wrote {out}/ (summary.json, samples.npz{'' if args.no_plots else ', figures'})")
 
 
@@ -541,7 +541,8 @@ def _plots(cfg, summary, batches, out: Path) -> None:
         plots_sweep.save(fig, out / "heatmap.png")
 
 
-def _table(summary: dict) -> str:
+def format_summary(summary: dict) -> str:
+    """The sweep's table of grid points, as printed after a run (and by ``smrlc show``)."""
     key = "ee_max_error_mm" if "ee_max_error_mm" in summary["points"][0] else "joint_error_norm"
     what = (
         "end-effector max error [mm]"

@@ -289,11 +289,11 @@ def _summary(key: str) -> dict:
 
 
 def test_sweep_table_header_has_one_unit():
-    from smrlc_jax.cli_sweep import _table
+    from smrlc_jax.cli_sweep import format_summary
 
-    head = _table(_summary("ee_max_error_mm")).splitlines()[0]
+    head = format_summary(_summary("ee_max_error_mm")).splitlines()[0]
     assert "end-effector max error [mm]" in head and "ee_max_error_mm" not in head
-    head = _table(_summary("joint_error_norm")).splitlines()[0]
+    head = format_summary(_summary("joint_error_norm")).splitlines()[0]
     assert "rad and m" in head and "joint_error_norm" not in head
 
 

@@ -291,12 +291,12 @@ def test_show_reads_sweep_tune_and_reproduce_files(small_toml, tmp_path, capsys)
     """Files shaped as those commands write them (the keys cli_sweep, cli_tune, cli_reproduce
     put in), so the test needs no sweep, tuning or reproduction run."""
     from smrlc_jax.cli_reproduce import format_claims
-    from smrlc_jax.cli_sweep import _table
+    from smrlc_jax.cli_sweep import format_summary
 
     sweep = tmp_path / "sweep"
     results.write_json(sweep / "summary.json", _sweep_summary())
     assert main(["show", str(sweep)]) == 0
-    assert _table(_sweep_summary()) in capsys.readouterr().out
+    assert format_summary(_sweep_summary()) in capsys.readouterr().out
 
     results.write_json(tmp_path / "tune" / "summary.json", _tune_summary())
     assert main(["show", str(tmp_path / "tune" / "summary.json")]) == 0
