@@ -268,3 +268,32 @@ def test_tune_refuses_a_fused_gradient_that_cannot_fit(tmp_path, monkeypatch, ca
     monkeypatch.setattr(limits, "device_bytes", lambda: room)
     with pytest.raises(limits.TooLarge, match=r"train = 3 "):
         limits.check_fused_gradient(small_config().experiment, 200, False)
+
+
+@pytest.mark.slow
+def test_adjoint_kernel_lowers_to_triton():
+    """The adjoint kernel (the step's vjp in the kernel body) lowers to Triton IR: every
+    primitive of the transposed step has a Triton rule (lowering for CUDA without a GPU)."""
+    from smrlc_jax.fused import FusedOptions, _simulate_fused
+    from tests.test_fused import _cross_lowering_available
+
+    if not _cross_lowering_available():
+        pytest.skip("needs a GPU or jaxlib ≤ 0.10.2 (later jaxlibs compile while lowering)")
+    cfg, exp = _experiment("rtz")
+    exp = dataclasses.replace(exp, dtype="float32")
+    batch = jax.tree_util.tree_map(
+        lambda x: x.astype(jnp.float32) if jnp.issubdtype(x.dtype, jnp.floating) else x,
+        _batch(cfg, exp, True),
+    )
+    opt = FusedOptions(block_size=128, interpret=False)
+    loss = _loss(LOSSES["torque"])
+
+    def L(g):
+        res, u, du = _simulate_fused(
+            exp, opt, g, batch.plant_params, batch.nominal_params, batch.disturbance,
+            batch.keys, None, True,
+        )  # fmt: skip
+        return loss((res.metrics, u, du), res.diverged)
+
+    text = jax.jit(jax.grad(L)).trace(cfg.gains).lower(lowering_platforms=("cuda",)).as_text()
+    assert "smrlc_fused_adjoint" in text and "triton" in text
