@@ -50,7 +50,6 @@ def controller_tables(cfg, *, learned: bool = True, provenance: dict | None = No
     n_tau, M = U.shape
     start = [int((j * lay.shift - lay.h) % M) for j in range(lay.n_blocks)]
     coeffs = np.zeros((M, n))
-    diverged = False
     if learned:
         coeffs, diverged = _learned(cfg)
         if diverged:

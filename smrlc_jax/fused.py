@@ -124,6 +124,13 @@ class _Tables(NamedTuple):
     m: int  # end-effector coordinates (0 without forward kinematics)
 
 
+def coefficients_per_joint(exp: Experiment) -> int:
+    """M: the learned coefficients per joint (1 for a controller without learning)."""
+    if exp.controller != "smrlc":
+        return 1
+    return learning_tables(exp.learning, exp.T, exp.dt, exp.a)[0].shape[1]
+
+
 def _tables(exp: Experiment, dtype, harmonics: int) -> _Tables:
     ref = traj.reference(exp.path, exp.plant, exp.dt)
     S = exp.steps_per_period
@@ -139,11 +146,7 @@ def _tables(exp: Experiment, dtype, harmonics: int) -> _Tables:
     w = 2 * np.pi * np.arange(1, H + 1) / exp.T
     trig = np.concatenate([np.cos(np.outer(t_in[:, 0], w)), np.sin(np.outer(t_in[:, 0], w))], 1)
     lay = exp.learning_layout()
-    M = (
-        learning_tables(exp.learning, exp.T, exp.dt, exp.a)[0].shape[1]
-        if exp.controller == "smrlc"
-        else 1
-    )
+    M = coefficients_per_joint(exp)
     start = np.asarray([(j * lay.shift - lay.h) % M for j in range(lay.n_blocks)], dtype=np.int32)
     return _Tables(
         ref=reftab,
@@ -242,8 +245,8 @@ class Parts:
     def zeros(self):
         return jnp.zeros((self.BS,), self.dtype)
 
-    def jzeros(self, k=None):
-        return J.Joints(self.zeros() for _ in range(self.n if k is None else k))
+    def jzeros(self):
+        return J.Joints(self.zeros() for _ in range(self.n))
 
     def tile(self, xs, height):
         """A (height, BS) array with xs[r] in row r: one 2-D store instead of len(xs) row stores."""
@@ -324,11 +327,6 @@ class Parts:
         z = self.jzeros
         acc = Acc(z(), z(), z(), z(), J.Joints([self.zeros()]))
         return KAcc(acc, TorqueAcc(z(), z(), z()) if self.stats else None)
-
-    def metric_values(self, acc: KAcc) -> list:
-        a, t = acc
-        out = [*a.max_e, *a.sum_e2, *a.sum_s2, *a.max_u, *a.max_ee]
-        return out + ([*t.sum_u2, *t.sum_du2] if t is not None else [])
 
     def advance(self, lp, c: Carry, acc: KAcc, x: Inputs, learn, k):
         """``step.step`` and the torque statistics (k: the step's index in the period)."""
@@ -454,6 +452,13 @@ class Parts:
         return t_off, p.astype(jnp.uint32) * np.uint32(self.exp.steps_per_period)
 
 
+def metric_values(acc: KAcc) -> list:
+    """The period's metrics as the kernel stores them, in ``METRIC_FIELDS``' order."""
+    a, t = acc
+    out = [*a.max_e, *a.sum_e2, *a.sum_s2, *a.max_u, *a.max_ee]
+    return out + ([*t.sum_u2, *t.sum_du2] if t is not None else [])
+
+
 def carry_values(c: Carry) -> list:
     return [v for field in c for v in field]
 
@@ -508,7 +513,7 @@ def _kernel_fn(parts: Parts, checkpoints: bool):
                 lp, gains, dist, refs, jb, *ca, t_off, k_base, coef_ref
             )
             c, acc = jax.lax.fori_loop(i32(0), i32(tabs.n_blocks), block, (c, parts.zero_acc()))
-            met_ref[p, :, :] = parts.tile(parts.metric_values(acc), parts.met_rows)
+            met_ref[p, :, :] = parts.tile(metric_values(acc), parts.met_rows)
             return c
 
         c = jax.lax.fori_loop(i32(0), i32(P), period, parts.initial_carry(ref_ref, dist))
@@ -626,7 +631,7 @@ def pack(exp, opt, gains, plant_params, nominal_params, disturbance, key, init_c
     slots = _slots(leaves, ranks)
     leaves = tuple(jnp.asarray(x, dtype) for x in leaves)
     harmonics = 0 if dist.periodic_cos is None else int(np.shape(dist.periodic_cos)[-2])
-    M = _tables(exp, dtype, harmonics).M
+    M = coefficients_per_joint(exp)
     BS = opt.block_size
     Bp = -(-B // BS) * BS
     pad = Bp - B

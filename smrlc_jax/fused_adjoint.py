@@ -44,7 +44,9 @@ from smrlc_jax.fused import (
     _Tables,
     carry_from,
     carry_values,
+    coefficients_per_joint,
     forward,
+    metric_values,
     pallas_call,
     rows_and_shared,
     split_metrics,
@@ -71,21 +73,30 @@ def unsupported_gradient(exp) -> list[str]:
     return []
 
 
-def adjoint_tables(exp, tabs: _Tables) -> _Tables:
-    """The forward's tables, re-blocked for a controller without learning (R ≤ MAX_BLOCK_STEPS)."""
+def adjoint_blocks(exp) -> tuple[int, int]:
+    """(R, n_blocks) the adjoint replays a period in: the learning layout's, or for a controller
+    without learning (whose blocks only organise the loop) blocks of at most MAX_BLOCK_STEPS."""
+    lay = exp.learning_layout()
     if exp.controller == "smrlc":
-        return tabs
-    n_tau = tabs.R * tabs.n_blocks
+        return lay.R, lay.n_blocks
+    n_tau = lay.R * lay.n_blocks
     R = max(d for d in range(1, min(MAX_BLOCK_STEPS, n_tau) + 1) if n_tau % d == 0)
-    nb = n_tau // R
+    return R, n_tau // R
+
+
+def adjoint_tables(exp, tabs: _Tables) -> _Tables:
+    """The forward's tables, re-blocked for a controller without learning (``adjoint_blocks``)."""
+    R, nb = adjoint_blocks(exp)
+    if (R, nb) == (tabs.R, tabs.n_blocks):
+        return tabs
     z = np.zeros((R, 1), tabs.uw.dtype)
     return tabs._replace(R=R, n_blocks=nb, start=np.zeros(nb, np.int32), uw=z, ww=z)
 
 
 def _acc_values(acc: KAcc) -> list:
-    a, t = acc
-    out = [*a.max_e, *a.sum_e2, *a.sum_s2, *a.max_u, *a.max_ee]
-    return out + ([*t.sum_u2, *t.sum_du2, *t.u_last] if t is not None else [])
+    """``fused.metric_values`` and u_last (what a step's replay needs besides the carry)."""
+    t = acc.torque
+    return metric_values(acc) + ([*t.u_last] if t is not None else [])
 
 
 def _acc_from(values, n: int, stats: bool) -> KAcc:
@@ -99,16 +110,8 @@ def _acc_from(values, n: int, stats: bool) -> KAcc:
 
 
 def _field(acc: KAcc, name: str):
-    a, t = acc
-    return {
-        "max_e": lambda: a.max_e,
-        "sum_e2": lambda: a.sum_e2,
-        "sum_s2": lambda: a.sum_s2,
-        "max_u": lambda: a.max_u,
-        "max_ee": lambda: a.max_ee,
-        "sum_u2": lambda: t.sum_u2,
-        "sum_du2": lambda: t.sum_du2,
-    }[name]()
+    """The running metric ``name`` of ``METRIC_FIELDS`` (an ``Acc`` or ``TorqueAcc`` field)."""
+    return getattr(acc.acc if name in Acc._fields else acc.torque, name)
 
 
 def _live_of(acc: KAcc, live: tuple) -> tuple:
@@ -122,12 +125,9 @@ def _live_of(acc: KAcc, live: tuple) -> tuple:
 def memory_per_rollout(exp, stats: bool = False) -> int:
     """Values of ``exp.dtype`` the reverse pass keeps per rollout (checkpoints, replay buffers,
     stores), besides the inputs and outputs of the forward kernel."""
-    from smrlc_jax.fused import _tables
-
-    tabs = adjoint_tables(exp, _tables(exp, np.float64, 0))
-    n, P, M, R, nb, Bw, a = (
-        exp.plant.n_dof, exp.periods, tabs.M, tabs.R, tabs.n_blocks, tabs.Bw, exp.a
-    )  # fmt: skip
+    R, nb = adjoint_blocks(exp)
+    n, P, M, a = exp.plant.n_dof, exp.periods, coefficients_per_joint(exp), exp.a
+    Bw = exp.learning_layout().B
     n_c = len(Carry._fields) * n
     n_acc = 4 * n + 1 + (3 * n if stats else 0)
     return (

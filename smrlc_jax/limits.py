@@ -273,11 +273,11 @@ def fused_gradient(exp, batch: int, torque_stats: bool, block_size: int = 128) -
     """(device bytes, bytes per rollout) of a value and gradient through the fused kernel: the
     reverse pass's checkpoints, replay buffers and stores (``fused_adjoint.memory_per_rollout``)
     and the forward's outputs with their cotangents, for the batch padded to the block size."""
-    from smrlc_jax.control.learning import tables
+    from smrlc_jax.fused import coefficients_per_joint
     from smrlc_jax.fused_adjoint import memory_per_rollout
 
     n = exp.plant.n_dof
-    M = tables(exp.learning, exp.T, exp.dt, exp.a)[0].shape[1] if exp.controller == "smrlc" else 1
+    M = coefficients_per_joint(exp)
     rows = 4 * n + 1 + (2 * n if torque_stats else 0)
     outputs = exp.periods * rows + n * M + 2 * n
     per = (memory_per_rollout(exp, torque_stats) + FUSED_GRADIENT_COPIES * outputs) * _itemsize(

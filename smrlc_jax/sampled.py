@@ -131,30 +131,35 @@ def reference_inputs(exp):
     return q_d, jnp.asarray(ref.qd), jnp.asarray(ref.qdd), p_d, t
 
 
+def _jacobians(exp, gains, params, nominal):
+    """``step_jacobians`` of ``exp`` in float64 along its reference (call under
+    ``jax.enable_x64``); nominal None: the true parameters."""
+    cast = lambda tree: jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), tree)
+    nominal = params if nominal is None else nominal
+    exp64 = dataclasses.replace(exp, dtype="float64")
+    return step_jacobians(exp64, cast(gains), cast(params), cast(nominal), *reference_inputs(exp))
+
+
 def sampled_loop(exp, gains, params, nominal=None) -> SampledLoop:
     """The Floquet analysis of ``exp``'s sampled loop at ``gains`` on the plant ``params``
     (nominal: the SMC's model; default the true parameters). Float64, on the host's default
     device; the learning is frozen at its target (module docstring)."""
     with jax.enable_x64(True):
-        exp64 = dataclasses.replace(exp, dtype="float64")
-        cast = lambda tree: jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), tree)
-        nominal = params if nominal is None else nominal
-        Js = step_jacobians(exp64, cast(gains), cast(params), cast(nominal), *reference_inputs(exp))
-        P, logs = monodromy(Js)
+        P, logs = monodromy(_jacobians(exp, gains, params, nominal))
         P, logs = np.asarray(P), float(logs)
     if not np.all(np.isfinite(P)):
         return SampledLoop(np.inf, np.inf, False, exp.dt, np.full(P.shape[0], np.nan), _STATE)
     eig = np.linalg.eigvals(P)
     eig = eig[np.argsort(-np.abs(eig))]
-    top = float(np.abs(eig[0]))
-    log10 = (np.log10(top) if top > 0 else -np.inf) + logs / np.log(10.0)
+    log10 = spectral_radius_log10(P, logs, eig)
     rho = float(10.0**log10) if log10 < 300 else np.inf
     return SampledLoop(rho, float(log10), bool(log10 < 0), exp.dt, eig, _STATE)
 
 
-def spectral_radius_log10(P, logs) -> float:
-    """log10 ρ(Φ) of ``monodromy``'s (Φ / s, log s)."""
-    top = float(np.max(np.abs(np.linalg.eigvals(np.asarray(P)))))
+def spectral_radius_log10(P, logs, eig=None) -> float:
+    """log10 ρ(Φ) of ``monodromy``'s (Φ / s, log s) (eig: the eigenvalues of Φ / s, if known)."""
+    eig = np.linalg.eigvals(np.asarray(P)) if eig is None else eig
+    top = float(np.max(np.abs(eig)))
     return (np.log10(top) if top > 0 else -np.inf) + float(logs) / np.log(10.0)
 
 
@@ -175,7 +180,7 @@ def log10_radius_estimate(Js):
         P = P @ P
         s = jnp.max(jnp.abs(P))
         s = jnp.where(jnp.isfinite(s) & (s > 0), s, 1.0)
-        P = P / jax.lax.stop_gradient(s) * (jax.lax.stop_gradient(s) / s)
+        P = P / s
         log_scale = 2.0 * log_scale + jnp.log(s)
     m = 2.0**SQUARINGS
     return (jnp.log(jnp.linalg.norm(P)) + log_scale) / (m * jnp.log(10.0))
@@ -185,9 +190,7 @@ def sampled_penalty(exp, gains, params, nominal, margin: float):
     """max(0, log10 ρ̂ − log10(1 − margin))² with ρ̂ = ``log10_radius_estimate``: zero while the
     sampled loop's spectral radius stays below 1 − margin (traceable, float64 inside)."""
     with jax.enable_x64(True):
-        exp64 = dataclasses.replace(exp, dtype="float64")
-        cast = lambda tree: jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), tree)
-        nominal = params if nominal is None else nominal
-        Js = step_jacobians(exp64, cast(gains), cast(params), cast(nominal), *reference_inputs(exp))
-        over = log10_radius_estimate(Js) - np.log10(1.0 - margin)
+        over = log10_radius_estimate(_jacobians(exp, gains, params, nominal)) - np.log10(
+            1.0 - margin
+        )
         return jnp.maximum(over, 0.0) ** 2
