@@ -3,9 +3,15 @@ control (Liu & Lee, ASME JDSMC 2000) in JAX."""
 
 __version__ = "0.1.0"
 
-from smrlc_jax import xla_flags as _xla_flags  # noqa: E402
 
-_xla_flags.apply()  # before anything initialises a JAX backend: see smrlc_jax/xla_flags.py
+def use_fast_cpu_loops() -> str:
+    """Append the CPU small-loop XLA option to ``XLA_FLAGS`` (``smrlc_jax/xla_flags.py``): each
+    simulation loop compiled as one function on the CPU. Call it before the first JAX computation
+    of the process (XLA reads ``XLA_FLAGS`` once); the ``smrlc`` command does it at start-up.
+    Importing smrlc_jax changes nothing. Returns the status ('set' or 'not set: <why>')."""
+    from smrlc_jax import xla_flags
+
+    return xla_flags.apply()
 
 # The public names are imported on first use (PEP 562), so that ``import smrlc_jax`` (and the
 # ``smrlc`` command's argument parsing, ``--help`` and ``--version``) does not import JAX.
@@ -85,4 +91,5 @@ __all__ = [
     "simulate_batch",
     "simulate_jit",
     "spec_from_dict",
+    "use_fast_cpu_loops",
 ]

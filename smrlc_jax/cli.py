@@ -447,7 +447,9 @@ def _run(command: str, args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from smrlc_jax import interrupt
+    from smrlc_jax import interrupt, xla_flags
+
+    xla_flags.apply()  # before any JAX backend starts (smrlc_jax/xla_flags.py)
 
     with interrupt.handling_sigint(""):  # from the start: no Ctrl-C may land inside JAX
         args = _parser().parse_args(argv)

@@ -1,4 +1,5 @@
-"""One process-wide XLA setting that makes the CPU loops faster: set on import.
+"""One process-wide XLA setting that makes the CPU loops faster: set by the ``smrlc`` command at
+start-up and by ``smrlc_jax.use_fast_cpu_loops()``, never by ``import smrlc_jax``.
 
 XLA's CPU runtime runs a compiled program as a sequence of "thunks", one per fused kernel,
 each launched at a cost of ~0.1 µs. The closed loop's inner step is tens of tiny kernels on
@@ -11,16 +12,18 @@ rollouts most, large batches least, and the tuning loss's gradient too (benchmar
 
 The threshold is an entry of ``DebugOptions.xla_backend_extra_options``, a map that JAX's
 per-program ``compiler_options`` cannot set; only ``XLA_FLAGS`` can, and XLA reads ``XLA_FLAGS``
-once, when JAX initialises its first backend. So ``import smrlc_jax`` appends the flag to
-``XLA_FLAGS`` when all of these hold (``status()`` says which did not):
+once, when JAX initialises its first backend. So ``apply()`` (called by ``smrlc_jax.cli.main``
+before it parses the arguments, and by ``smrlc_jax.use_fast_cpu_loops()`` for library users, who
+call it before their first JAX computation) appends the flag to ``XLA_FLAGS`` when all of these
+hold (``status()`` says which did not):
 
 - the environment variable ``SMRLC_JAX_XLA_FLAGS`` is not ``0`` (set it to ``0`` to opt out; it
   does not remove the flag from an ``XLA_FLAGS`` that already holds it, e.g. one inherited from a
   parent process that imported smrlc_jax);
 - the user's ``XLA_FLAGS`` names no ``xla_backend_extra_options`` of their own (never
   overwritten: theirs wins, ours is not added);
-- no JAX backend is initialised yet (otherwise the flag would have no effect; import
-  smrlc_jax before the first JAX computation to get it).
+- no JAX backend is initialised yet (otherwise the flag would have no effect; call it before
+  the first JAX computation to get it).
 
 The option is a CPU-backend key: an H100 run with it in XLA_FLAGS compiled and ran as before
 (fused kernel 2.57·10¹⁰ against 2.58·10¹⁰ rollout-steps/s, benchmarks/RESULTS.md). Results are the same computation
@@ -79,6 +82,6 @@ def apply() -> str:
 
 
 def status() -> str:
-    """What ``import smrlc_jax`` did with the flag ('set', or 'not set: <why>'), for results
-    files."""
+    """What ``apply()`` did with the flag ('set', or 'not set: <why>'; 'not applied' when nothing
+    called it in this process), for results files."""
     return _status if _status is not None else "not applied"

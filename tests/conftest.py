@@ -17,6 +17,10 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     atexit.register(shutil.rmtree, _cache, ignore_errors=True)
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
+from smrlc_jax import xla_flags  # noqa: E402
+
+xla_flags.apply()  # as the smrlc command does, before JAX starts a backend
+
 import jax  # noqa: E402
 import pytest  # noqa: E402
 

@@ -48,6 +48,7 @@ import sys
 import numpy as np
 sys.path.insert(0, {root!r})
 import smrlc_jax  # first, as in the parent: its XLA flag precedes jax's start (xla_flags.py)
+smrlc_jax.use_fast_cpu_loops()
 import jax
 assert jax.device_count() == 8, jax.devices()
 assert smrlc_jax.xla_flags.status() == {flag!r}, smrlc_jax.xla_flags.status()

@@ -1,5 +1,5 @@
-"""The small-loop XLA flag set on import (smrlc_jax/xla_flags.py): when it is set, what it
-leaves alone, that it reaches the compiled program, and that results agree with a run without it."""
+"""The small-loop XLA flag (smrlc_jax/xla_flags.py), set by the smrlc command and by
+``smrlc_jax.use_fast_cpu_loops()``, never by the import: when it is set, what it leaves alone, that it reaches the compiled program, and that results agree with a run without it."""
 
 from __future__ import annotations
 
@@ -19,6 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PROBE = """
 import json, sys
 import smrlc_jax
+smrlc_jax.use_fast_cpu_loops()
 import jax
 jax.config.update("jax_enable_x64", True)
 import numpy as np
@@ -113,8 +114,23 @@ def test_flag_changes_results_only_by_rounding(probes):
 def test_users_extra_options_are_not_overwritten():
     user = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=2048"
     code = (
-        "import os, smrlc_jax; print(os.environ['XLA_FLAGS']); print(smrlc_jax.xla_flags.status())"
+        "import os, smrlc_jax; smrlc_jax.use_fast_cpu_loops(); print(os.environ['XLA_FLAGS']); "
+        "print(smrlc_jax.xla_flags.status())"
     )
     flags, status = _run(code, XLA_FLAGS=user)[-2:]
     assert flags == user
     assert "its own" in status
+
+
+def test_import_changes_no_environment_the_command_does():
+    code = (
+        "import os, smrlc_jax\n"
+        "from smrlc_jax import sim, xla_flags\n"
+        "print('R', repr(os.environ.get('XLA_FLAGS', '')), xla_flags.status())\n"
+        "from smrlc_jax import cli\n"
+        "try:\n    cli.main(['--version'])\nexcept SystemExit:\n    pass\n"
+        "print('R', repr(os.environ.get('XLA_FLAGS', '')), xla_flags.status())\n"
+    )
+    before, after = [line for line in _run(code) if line.startswith("R ")]
+    assert before == "R '' not applied"
+    assert after == f"R {xla_flags.FLAG!r} set"
