@@ -50,10 +50,13 @@ OUTPUTS = (
     "tuned.toml",
     "summary.json",
     "random_search.json",
+    "cmaes_search.json",
+    "bo_search.json",
     "loss.png",
     "gains.png",
     "per_period.png",
     "random_search.png",
+    "baselines.png",
 )
 
 TABLES = {
@@ -78,13 +81,21 @@ TABLES = {
         "name", "learning_rate", "options", "schedule", "final_fraction", "warmup_steps",
         "clip_norm", "patience", "min_delta", "backoff", "max_backoffs",
     },
-    "tune.baseline": {"random_search", "budget", "radius", "seed"},
+    "tune.baseline": {"random_search", "methods", "budget", "radius", "seed"},
 }  # fmt: skip
 """Allowed keys per table (sub-tables are listed in their parent)."""
 
 SUBTABLES = ("gains", "simulated", "bound", "mix", "batch", "surrogate", "optimizer", "baseline")
 BOUND_SOURCES = ("given", "fit")
-LABELS = {"before": "before", "after": "tuned", "random_search": "random search"}
+LABELS = {
+    "before": "before",
+    "after": "tuned",
+    "random_search": "random search",
+    "cmaes": "CMA-ES",
+    "bo": "BO (TPE)",
+}
+SEARCH_TAGS = {"random": "random_search", "cmaes": "cmaes", "bo": "bo"}
+"""The key of each baseline's evaluations in ``summary.json`` (``evaluations.<batch>``)."""
 BUDGETS = ("compute", "evaluations")
 
 
@@ -102,7 +113,9 @@ def add_arguments(p) -> None:
         help=f"continue an interrupted tune in --out from its last step (kept in {PARTIAL}/)",
     )
     p.add_argument(
-        "--no-baseline", action="store_true", help="skip the random-search baseline (faster)"
+        "--no-baseline",
+        action="store_true",
+        help="skip the baselines ([tune.baseline].methods; faster)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument(
@@ -143,10 +156,26 @@ class Setup:
     n_heldout: int
     seed: int
     baseline: bool
+    methods: tuple  # baselines.METHODS to run (empty: none); baseline = bool(methods)
     budget: str
     radius: float
     baseline_seed: int
     raw: dict
+
+
+def _baseline_methods(bl: dict, run_random: bool) -> tuple:
+    """[tune.baseline].methods (default: ["random"], or none with random_search = false)."""
+    from smrlc_jax import baselines
+
+    if "methods" not in bl:
+        return ("random",) if run_random else ()
+    methods = baselines.check_methods(bl["methods"])
+    if "random" in methods and not run_random:
+        raise ConfigError(
+            f"[tune.baseline].methods = {list(methods)!r} lists 'random' but random_search = "
+            "false; drop one of the two"
+        )
+    return methods
 
 
 def _sub(table: dict, key: str, where: str) -> dict:
@@ -412,6 +441,7 @@ def setup_from_dict(raw: dict, *, base_dir, name: str, steps=None, path=None) ->
     run_bl = bl.get("random_search", True)
     if not isinstance(run_bl, bool):
         raise ConfigError(f"[tune.baseline].random_search = {run_bl!r} must be true or false")
+    methods = _baseline_methods(bl, run_bl)
     return Setup(
         path=Path(path) if path else Path(name),
         name=run_name,
@@ -433,7 +463,8 @@ def setup_from_dict(raw: dict, *, base_dir, name: str, steps=None, path=None) ->
         n_train=n_train,
         n_heldout=n_held,
         seed=seed,
-        baseline=run_bl,
+        baseline=bool(methods),
+        methods=methods,
         budget=_choice("[tune.baseline].budget", bl.get("budget", "compute"), BUDGETS),
         radius=_opt(bl, "radius", "tune.baseline", 0.5, positive=True),
         baseline_seed=_opt(bl, "seed", "tune.baseline", seed + 1, nonneg=True, integer=True),
@@ -632,7 +663,7 @@ def _loss_unit(setup: Setup) -> str:
     return "mm or mrad" if u == 1e-3 else f"error ÷ {u:g} m or rad"
 
 
-def _plots(out: Path, setup: Setup, problem, res, evs: dict, rs, multiple=None) -> list[Path]:
+def _plots(out: Path, setup: Setup, problem, res, evs: dict, searches, multiple=None) -> list[Path]:
     from smrlc_jax import plots
 
     files = []
@@ -664,8 +695,8 @@ def _plots(out: Path, setup: Setup, problem, res, evs: dict, rs, multiple=None) 
                 steps, gp, out / "gains.png", title=f"{setup.name}: free gains over the iterations"
             )
         )
-    if rs is not None:
-        files.append(_search_plot(out, setup, res, rs, multiple, law, sur_on))
+    if searches:
+        files.append(_search_plot(out, setup, res, searches, multiple, law, sur_on))
     key = "heldout" if "heldout" in evs else "train"
     units = problem.experiment.plant.joint_units
     scale = 1e3
@@ -686,9 +717,11 @@ def _plots(out: Path, setup: Setup, problem, res, evs: dict, rs, multiple=None) 
     return files
 
 
-def _search_plot(out: Path, setup: Setup, res, rs, multiple, law: str, sur_on: bool) -> Path:
-    """random_search.png: the random search and the gradient run on one cost axis, in forward
-    passes of the training loss (a gradient step costs ``multiple`` of them, as measured)."""
+def _search_plot(out: Path, setup: Setup, res, searches, multiple, law: str, sur_on: bool) -> Path:
+    """The baselines (``searches``: method -> tune.SearchResult) and the gradient run on one cost
+    axis, in forward passes of the training loss (a gradient step costs ``multiple`` of them,
+    as measured): ``random_search.png`` when the random search is the only baseline (the
+    default), else ``baselines.png``."""
     from smrlc_jax import plots
 
     k = multiple if multiple and math.isfinite(multiple) else 1.0
@@ -698,36 +731,105 @@ def _search_plot(out: Path, setup: Setup, res, rs, multiple, law: str, sur_on: b
     loss = np.array([h["loss"] if h["accepted"] else np.nan for h in hist], dtype=float)
     user = [(x, h["user_law_loss"]) for x, h in zip(x_grad, hist, strict=True)
             if h.get("user_law_loss") is not None]  # fmt: skip
-    x_rs = np.arange(1, len(rs.history) + 1, dtype=float)
-    cand = np.array([np.nan if h["loss"] is None else h["loss"] for h in rs.history], float)
-    best = np.array([np.nan if h["best"] is None else h["best"] for h in rs.history], float)
-    curves = [
-        ("random search: each candidate (user's law)", x_rs, cand,
-         {"ls": "none", "marker": ".", "ms": 4, "color": "C1", "alpha": 0.5}),
-        ("random search: best so far (user's law)", x_rs, best,
-         {"color": "C1", "drawstyle": "steps-post", "lw": 1.5}),
+    curves, values = [], [loss[acc & np.isfinite(loss)]]
+    colours = {"random": "C1", "cmaes": "C2", "bo": "C3"}
+    for method, found in searches.items():
+        name, c = LABELS[SEARCH_TAGS[method]], colours[method]
+        x_rs = np.arange(1, len(found.history) + 1, dtype=float)
+        cand = np.array([np.nan if h["loss"] is None else h["loss"] for h in found.history], float)
+        best = np.array([np.nan if h["best"] is None else h["best"] for h in found.history], float)
+        curves += [
+            (f"{name}: each candidate (user's law)", x_rs, cand,
+             {"ls": "none", "marker": ".", "ms": 4, "color": c,
+              "alpha": 0.5 if len(searches) == 1 else 0.25}),
+            (f"{name}: best so far (user's law)", x_rs, best,
+             {"color": c, "drawstyle": "steps-post", "lw": 1.5}),
+        ]  # fmt: skip
+        values.append(cand[np.isfinite(cand)])
+    curves.append(
         (f"gradient run: training loss ({law})", x_grad[acc], loss[acc],
-         {"color": "C0", "marker": "o", "ms": 3}),
-    ]  # fmt: skip
+         {"color": "C0", "marker": "o", "ms": 3})
+    )  # fmt: skip
     if user and sur_on:
         ux, uy = np.array(user, dtype=float).T
         curves.append(
             ("gradient run: user's law at the steps checked", ux, uy,
              {"color": "C0", "ls": "none", "marker": "s", "ms": 6, "mfc": "none"})
         )  # fmt: skip
+    which = "the baselines" if len(searches) > 1 else "the random search"
     note = (
         f"Cost: forward passes of the training loss; a gradient step counts {k:.2g} (measured "
         f"value-and-gradient ÷ forward time). Budget: {setup.budget}."
         + (" The surrogate and the user's law are different losses: compare the squares and "
-           "the random search." if sur_on else "")
+           f"{which}." if sur_on else "")
     )  # fmt: skip
-    values = np.concatenate([cand[np.isfinite(cand)], loss[acc & np.isfinite(loss)]])
+    values = np.concatenate(values)
     log = values.size > 1 and np.all(values > 0) and values.max() / values.min() > 20
+    only_random = list(searches) == ["random"]
     return plots.overlay(
-        curves, out / "random_search.png", xlabel="cost (forward passes of the training loss)",
+        curves, out / ("random_search.png" if only_random else "baselines.png"),
+        xlabel="cost (forward passes of the training loss)",
         ylabel=f"training loss L ({_loss_unit(setup)})", log=bool(log), note=note,
-        title=f"{setup.name}: random search against the gradient run, training batch",
+        title=f"{setup.name}: {which} against the gradient run, training batch",
     )  # fmt: skip
+
+
+def _baselines_record(setup: Setup, res, evs: dict, searches: dict, multiple, budget) -> dict:
+    """summary.json's ``baselines``: per method (the gradient run included) its compute in
+    forward passes of the training loss, best training loss and held-out loss."""
+    from smrlc_jax import baselines
+
+    key = "heldout" if "heldout" in evs else "train"
+    n_sel = sum(h.get("user_law_loss") is not None for h in res.history)
+    out = {
+        "budget": setup.budget,
+        "budget_forward_passes": budget,
+        "gradient_cost_multiple": multiple,
+        "report_batch": key,
+        "gradient": {
+            "compute_forward_passes": res.steps * multiple + n_sel,
+            "steps": res.steps,
+            "selection_forward_passes": n_sel,
+            "training_loss": evs["train"]["after"]["loss"],
+            f"{key}_loss": evs[key]["after"]["loss"],
+        },
+    }
+    for method, found in searches.items():
+        tag = SEARCH_TAGS[method]
+        out[method] = {
+            "method": baselines.DESCRIPTIONS[method],
+            "evaluations": len(found.history),
+            "compute_forward_passes": len(found.history),
+            "seed": setup.baseline_seed,
+            "generator_seed": setup.baseline_seed if method == "random"
+            else baselines.method_seed(setup.baseline_seed, method),
+            "best_search_loss": found.loss if math.isfinite(found.loss) else None,
+            "training_loss": evs["train"][tag]["loss"],
+            f"{key}_loss": evs[key][tag]["loss"],
+            "wall_s": found.wall_s,
+            "gains": {k: np.asarray(v).tolist() for k, v in found.gains._asdict().items()},
+        }  # fmt: skip
+        if method == "bo":
+            out[method]["box"] = f"θ0 ± {baselines.BO_BOX_SIGMAS:g}·{setup.radius:g} per entry"
+    return out
+
+
+def format_baselines(rec: dict) -> str:
+    """The printed table of summary.json's ``baselines``: compute, training and report-batch
+    loss (user's law) per method, the gradient run first."""
+    key = rec["report_batch"]
+    names = {"gradient": "gradient"} | {m: LABELS[SEARCH_TAGS[m]] for m in rec
+                                        if m in SEARCH_TAGS}  # fmt: skip
+    lines = [
+        f"  {'method':>13}  {'forward passes':>14}  {'training loss':>13}  {key + ' loss':>13}"
+    ]
+    for m, name in names.items():
+        r = rec[m]
+        lines.append(
+            f"  {name:>13}  {r['compute_forward_passes']:>14.0f}  {r['training_loss']:>13.4g}  "
+            f"{r[key + '_loss']:>13.4g}"
+        )
+    return "baselines at equal compute (user's law):\n" + "\n".join(lines)
 
 
 def _fingerprint(setup: Setup) -> str:
@@ -845,6 +947,10 @@ def _run(args, where: dict) -> int:
     if args.steps is not None and args.steps < 1:
         raise UsageError(f"--steps {args.steps}: zero budget; give at least 1 optimiser step")
     setup = read_setup(args.config, steps=args.steps)
+    if setup.baseline and not args.no_baseline:
+        from smrlc_jax import baselines
+
+        baselines.require(setup.methods)  # the extra's packages, before any compute
     out = Path(args.out or f"{OUT_ROOT}/{setup.name}")
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {str(out)!r} is a file; give a folder")
@@ -935,23 +1041,32 @@ def _run(args, where: dict) -> int:
 
     rs = None
     baseline = None
+    searches = {}  # method -> tune.SearchResult, in [tune.baseline].methods' order
     interrupt.check()
     if setup.baseline and not args.no_baseline:
+        from smrlc_jax import baselines as bls
+
         n_rs = res.steps if setup.budget == "evaluations" else max(1, round(res.steps * multiple))
-        bar = _Progress(n_rs, "random search", args.quiet)
-        try:
-            rs = tune.random_search(
-                problem,
-                evaluations=n_rs,
-                radius=setup.radius,
-                seed=setup.baseline_seed,
-                callback=lambda entry: (bar(entry), interrupt.check()),
-            )
-        finally:
-            bar.close()
-        evs["train"]["random_search"] = _evaluation(tune.evaluate(problem, rs.gains))
-        if held is not None:
-            evs["heldout"]["random_search"] = _evaluation(tune.evaluate(problem, rs.gains, held))
+        for method in setup.methods:
+            bar = _Progress(n_rs, LABELS[SEARCH_TAGS[method]], args.quiet)
+            try:
+                searches[method] = bls.search(
+                    method,
+                    problem,
+                    evaluations=n_rs,
+                    radius=setup.radius,
+                    seed=setup.baseline_seed,
+                    callback=lambda entry, bar=bar: (bar(entry), interrupt.check()),
+                )
+            finally:
+                bar.close()
+            tag = SEARCH_TAGS[method]
+            gains = searches[method].gains
+            evs["train"][tag] = _evaluation(tune.evaluate(problem, gains))
+            if held is not None:
+                evs["heldout"][tag] = _evaluation(tune.evaluate(problem, gains, held))
+        rs = searches.get("random")
+    if rs is not None:
         baseline = {
             "method": "random search θ = θ0 + radius·z, z ~ N(0, I), best kept (θ0 included)",
             "budget": setup.budget,
@@ -1003,6 +1118,9 @@ def _run(args, where: dict) -> int:
         "forward_backend": _backend_record(problem),
         "sample_devices": share_devices,
         "baseline": baseline,
+        "baselines": _baselines_record(setup, res, evs, searches, multiple, n_rs)
+        if searches
+        else None,
         "provenance": provenance(config=setup.cfg.resolved, seed=setup.seed),
     }
     if setup.bound_fit is not None and {"Lambda", "Gamma"} & set(setup.free):
@@ -1014,9 +1132,9 @@ def _run(args, where: dict) -> int:
     interrupt.check()
     files = [write_json(out / "history.json", res.history)]
     files.append(write_atomic(out / "tuned.toml", _tuned_toml(setup, res.gains)))
-    if rs is not None:
-        files.append(write_json(out / "random_search.json", rs.history))
-    files += _plots(out, setup, problem, res, evs, rs, multiple)
+    for method, found in searches.items():
+        files.append(write_json(out / f"{method}_search.json", found.history))
+    files += _plots(out, setup, problem, res, evs, searches, multiple)
     summary["wall_s"]["total"] = time.perf_counter() - t_start
     summary["files"] = sorted(p.name for p in files) + ["summary.json"]
     write_json(out / "summary.json", summary)
@@ -1047,6 +1165,8 @@ def _run(args, where: dict) -> int:
             f"random search ({baseline['evaluations']} evaluations, {setup.budget} budget): "
             f"{key} loss {evs[key]['random_search']['loss']:.4g}"
         )
+    if set(searches) - {"random"}:
+        print(format_baselines(summary["baselines"]))
     print(
         f"bound (sound, docs/theory.md §5): before "
         f"{bound_inputs.format_bound(summary['bound_before'])}, after "

@@ -1,0 +1,150 @@
+"""The tune's baselines (smrlc_jax.baselines): the method list is validated before any compute,
+a missing package names the extra to install, every method stays within its budget of forward
+passes (counted at the loss call, not from its own history), starts from θ0, and the same seed
+gives the same candidates; the comparison figure and table are written. The budget and seed
+tests run on the bound loss (one forward pass: the theorem's bound, no simulation); the end to
+end `smrlc tune` with all three methods is slow."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+
+import numpy as np
+import pytest
+
+from smrlc_jax import baselines, tune
+from smrlc_jax.cli import main
+from smrlc_jax.validate import ConfigError
+from tests.test_tune import _small_problem, _tiny_tuning
+
+pytest.importorskip("cma", reason="CMA-ES baseline needs cma: pip install 'smrlc-jax[baselines]'")
+pytest.importorskip("optuna", reason="BO baseline needs optuna: pip install 'smrlc-jax[baselines]'")
+
+BUDGET = 14  # θ0, one generation of CMA-ES (11 for 14 entries of θ) and a cut one of 2
+
+
+@pytest.fixture(scope="module")
+def bound_problem():
+    return _small_problem(tune.Loss("bound"), free=["Lambda", "Gamma", "K", "Q"])
+
+
+@pytest.fixture
+def counted(monkeypatch):
+    """The number of training-loss forward passes, counted where they are made."""
+    calls = []
+    real = tune._training_loss_call
+
+    def call(*a):
+        calls.append(1)
+        return real(*a)
+
+    monkeypatch.setattr(tune, "_training_loss_call", call)
+    return calls
+
+
+@pytest.mark.parametrize(
+    "value,match",
+    [
+        ("cmaes", "must be a list of names from ['random', 'cmaes', 'bo']"),
+        (["random", "nelder"], "unknown ['nelder']; allowed: ['random', 'cmaes', 'bo']"),
+        (["bo", "bo"], "lists ['bo'] twice"),
+        ([1], "must be a list of names"),
+    ],
+)
+def test_method_list_is_validated(value, match):
+    with pytest.raises(ConfigError, match=match.replace("[", r"\[").replace("]", r"\]")):
+        baselines.check_methods(value)
+
+
+def test_methods_default_and_conflict(tmp_path, capsys):
+    from smrlc_jax import cli_tune
+
+    cfg, _ = _tiny_tuning(tmp_path)
+    assert cli_tune.read_setup(cfg).methods == ("random",)
+    cfg, _ = _tiny_tuning(tmp_path, baseline={"random_search": False})
+    assert cli_tune.read_setup(cfg).methods == ()
+    cfg, _ = _tiny_tuning(tmp_path, baseline={"methods": ["cmaes", "bo"]})
+    assert cli_tune.read_setup(cfg).methods == ("cmaes", "bo")
+    cfg, _ = _tiny_tuning(tmp_path, baseline={"random_search": False, "methods": ["random"]})
+    rc = main(["tune", "--config", str(cfg), "--out", str(tmp_path / "o"), "--quiet"])
+    assert rc == 2 and "lists 'random' but random_search = false" in capsys.readouterr().err
+
+
+def test_missing_package_names_the_extra(tmp_path, capsys, monkeypatch):
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "cma" else real(name, *a)
+    )
+    with pytest.raises(ConfigError, match=r"'cmaes' needs the package cma, which is not"):
+        baselines.require(["random", "cmaes", "bo"])
+    baselines.require(["random", "bo"])  # optuna is there
+    cfg, _ = _tiny_tuning(tmp_path, baseline={"methods": ["random", "cmaes"]})
+    rc = main(["tune", "--config", str(cfg), "--out", str(tmp_path / "o"), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "pip install 'smrlc-jax[baselines]'" in err, err
+    assert not (tmp_path / "o").exists()  # refused before any compute or output
+
+
+@pytest.mark.parametrize("method", ["random", "cmaes", "bo"])
+def test_each_method_keeps_to_its_budget_and_its_seed(bound_problem, counted, method):
+    run = lambda seed: baselines.search(
+        method, bound_problem, evaluations=BUDGET, radius=0.5, seed=seed
+    )
+    a = run(3)
+    assert len(counted) == len(a.history) <= BUDGET
+    if method != "cmaes":  # CMA-ES may stop early on its own criteria, never late
+        assert len(a.history) == BUDGET
+    theta0 = tune._training_loss(bound_problem, bound_problem.eval_exp(), bound_problem.gains)
+    assert a.history[0]["loss"] == pytest.approx(theta0, rel=1e-6)  # θ0 is evaluation 0
+    losses = [h["loss"] for h in a.history if h["loss"] is not None]
+    assert a.loss == min(losses) <= losses[0]
+    assert [h["best"] for h in a.history] == list(np.minimum.accumulate(losses))
+    b = run(3)
+    assert [h["loss"] for h in b.history] == [h["loss"] for h in a.history]
+    for k in tune.GAIN_NAMES:
+        np.testing.assert_array_equal(getattr(a.gains, k), getattr(b.gains, k), err_msg=k)
+    c = baselines.search(method, bound_problem, evaluations=3, radius=0.5, seed=4)
+    assert [h["loss"] for h in c.history][1:] != [h["loss"] for h in a.history][1:3]
+
+
+def test_seeds_are_drawn_from_the_run_seed():
+    s = {m: baselines.method_seed(7, m) for m in baselines.METHODS}
+    assert len(set(s.values())) == 3 and all(1 <= v < 2**31 - 1 for v in s.values())
+    assert s == {m: baselines.method_seed(7, m) for m in baselines.METHODS}
+    assert baselines.method_seed(8, "bo") != s["bo"]
+
+
+@pytest.mark.slow
+def test_tune_with_all_three_baselines_writes_summary_figure_and_table(tmp_path, capsys):
+    cfg, _ = _tiny_tuning(tmp_path, baseline={"methods": ["random", "cmaes", "bo"]}, steps=3)
+    out = tmp_path / "out"
+    assert main(["tune", "--config", str(cfg), "--out", str(out), "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    s = json.loads((out / "summary.json").read_text())
+    rec = s["baselines"]
+    budget = rec["budget_forward_passes"]
+    assert budget == 3 and rec["budget"] == "evaluations"
+    assert rec["gradient"]["compute_forward_passes"] == pytest.approx(
+        3 * s["gradient_cost_multiple"] + rec["gradient"]["selection_forward_passes"]
+    )
+    for m, tag in (("random", "random_search"), ("cmaes", "cmaes"), ("bo", "bo")):
+        r = rec[m]
+        assert r["compute_forward_passes"] == r["evaluations"] <= budget
+        assert r["heldout_loss"] == s["evaluations"]["heldout"][tag]["loss"]
+        assert math.isfinite(r["training_loss"]) and math.isfinite(r["best_search_loss"])
+        hist = json.loads((out / f"{m}_search.json").read_text())
+        assert len(hist) == r["evaluations"]
+        assert min(h["loss"] for h in hist if h["loss"] is not None) == r["best_search_loss"]
+        assert f"{cli_label(m)}" in printed
+    assert s["baseline"]["evaluations"] == budget  # the random search's record as before
+    assert (out / "baselines.png").stat().st_size > 0
+    assert not (out / "random_search.png").exists()
+    assert "baselines at equal compute" in printed
+
+
+def cli_label(method):
+    from smrlc_jax.cli_tune import LABELS, SEARCH_TAGS
+
+    return LABELS[SEARCH_TAGS[method]]
