@@ -54,6 +54,7 @@ SECTIONS = {
         "model",  # the keys below: plant = "mjx" only
         "kinematics",
         "allow_constraints",
+        "actuators",
     },
     "timing": {"dt", "substeps", "integrator", "a", "delay"},
     "trajectory": None,  # depends on kind
@@ -194,7 +195,7 @@ def from_dict(raw: dict, name: str = "config", base_dir: str | Path = ".") -> Co
         plant = _mjx_plant(ex, Path(base_dir))
         plant_name = "mjx"
     else:
-        mjx_keys = sorted({"model", "kinematics", "allow_constraints"} & set(ex))
+        mjx_keys = sorted({"model", "kinematics", "allow_constraints", "actuators"} & set(ex))
         if mjx_keys:
             raise ConfigError(f"[experiment].{mjx_keys[0]} is only for plant = 'mjx'")
         plant_name = _choice("experiment", "plant", ex.get("plant", "rtz"), [*PLANTS, "mjx"])
@@ -261,6 +262,10 @@ def from_dict(raw: dict, name: str = "config", base_dir: str | Path = ".") -> Co
                 f"[controller].torque_limit has {len(tl)} entries; give {plant.n_dof} (one per joint) or one"
             )
         torque_limit = tuple(_num("controller", "torque_limit", x, positive=True) for x in tl)
+    elif plant_name == "mjx":  # the model's effort limits, where actuators = "motors" found them
+        from smrlc_jax.plants import mjx
+
+        torque_limit = mjx.describe(plant).effort_limit
     delay = tm.get("delay", True)
     if not isinstance(delay, bool):
         raise ConfigError(f"[timing].delay = {delay!r} must be true or false")
@@ -328,7 +333,7 @@ def from_dict(raw: dict, name: str = "config", base_dir: str | Path = ".") -> Co
             ),
             **{
                 k: ex[k]
-                for k in ("kinematics", "allow_constraints")
+                for k in ("kinematics", "allow_constraints", "actuators")
                 if k in ex and plant_name == "mjx"
             },
             "controller": exp.controller,

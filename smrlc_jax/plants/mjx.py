@@ -37,6 +37,25 @@ constraint solver: not smooth, so gradients through them are unreliable, and out
 bias and the friction would not give q̈). Our models disable contacts (``<flag contact=
 "disable"/>``, every geom ``contype = conaffinity = 0``); the robots here need none.
 
+URDF files (``.urdf``, or a string whose root element is ``<robot>``) compile through MuJoCo's URDF
+importer (its defaults: visual geoms discarded, static links fused into their parents); collision
+meshes MuJoCo cannot read (a missing file, or a format other than STL, OBJ or MSH) are dropped
+with a note, since the dynamics use only the links' ``<inertial>``; a site ``end_effector`` is
+added at the tip link of a serial chain that has none. A URDF has no actuators, so it needs
+``actuators="motors"``.
+
+``actuators="motors"`` (``[experiment].actuators = "motors"``) adapts a model to the conventions
+above instead of refusing it: its actuators (position servos, motors with a gear, none at all)
+are replaced by one plain motor of gear 1 per hinge or slide joint, contacts are disabled, joint
+limits removed, a joint's ``frictionloss`` becomes its Coulomb level F_c (``smrlc_coulomb``) and
+the model's integrator becomes Euler without ``eulerdamp`` (so that ``mj_step`` is one substep of
+the project's; the plant integrates with the experiment's Δt either way). The torque limits the
+model states (a joint's ``actuatorfrcrange``, which MuJoCo reads from a URDF's ``<limit effort>``,
+else the replaced actuator's force or control range times its gear) are not applied inside the
+plant (a clamp there is not smooth) but returned as ``describe(plant).effort_limit``: the
+config takes them as ``[controller].torque_limit`` unless it gives its own. Every change is one
+line of ``describe(plant).notes``, printed on stderr when a config loads the model.
+
 Kinematics: MJCF has no inverse kinematics. ``kinematics="rtz"`` (or the custom text
 ``smrlc_kinematics``) borrows forward and inverse kinematics from an analytic plant, after checking
 its forward kinematics against the model's ``end_effector`` site at random joint positions; without
@@ -46,10 +65,13 @@ it the forward kinematics is that site through MJX and paths must be joint-space
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import hashlib
 import io
 import os
+import sys
+import xml.etree.ElementTree as ET
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -71,7 +93,7 @@ with contextlib.redirect_stdout(io.StringIO()):
 KINEMATICS = {"rtz": rtz.RTZ, "planar2": planar2.PLANAR2}
 """Analytic plants whose forward and inverse kinematics an MJX plant may borrow, by name."""
 
-CONFIG_KEYS = ("model", "kinematics", "allow_constraints")
+CONFIG_KEYS = ("model", "kinematics", "allow_constraints", "actuators")
 """Keys of a config's [experiment] table that ``plant_from_config`` reads (with plant = 'mjx')."""
 
 # XLA's CPU fusion emitters (jaxlib 0.10's default) make MJX programs ~400× slower to run and
@@ -81,6 +103,11 @@ COULOMB_NUMERIC = "smrlc_coulomb"
 VS_NUMERIC = "smrlc_v_s"
 KINEMATICS_TEXT = "smrlc_kinematics"
 DEFAULT_V_S = 0.01
+ACTUATORS = ("model", "motors")
+"""``actuators``: 'model' keeps the model's (they must be plain joint motors), 'motors' replaces
+them by one plain motor of gear 1 per hinge or slide joint."""
+MESH_FORMATS = (".stl", ".obj", ".msh")  # mesh files MuJoCo 3 reads without a plugin
+END_EFFECTOR = "end_effector"
 _FK_CHECK_TOL = 1e-9  # m: the analytic and MJCF end effectors must agree to this (float64)
 
 
@@ -113,7 +140,10 @@ class MJXModel:
     """What a plant was built from: the compiled C model and the maps read from it.
 
     actuator_of_joint (n,): the actuator that drives each joint; joint_of_actuator (n,) its
-    inverse (u[joint_of_actuator] is MuJoCo's ctrl); site: the end-effector site id or −1.
+    inverse (u[joint_of_actuator] is MuJoCo's ctrl); site: the end-effector site id or −1;
+    notes: what ``actuators="motors"`` or the URDF import changed or assumed, one line each;
+    effort_limit (n,): the model's torque (N·m) or force (N) limit per joint, in joint order, where
+    ``actuators="motors"`` found one for every joint (else None).
     """
 
     mj_model: mujoco.MjModel
@@ -128,6 +158,8 @@ class MJXModel:
     site: int
     kinematics: str | None
     has_constraints: bool
+    notes: tuple[str, ...] = ()
+    effort_limit: tuple[float, ...] | None = None
 
 
 _DESCRIPTIONS: dict[Plant, MJXModel] = {}
@@ -145,29 +177,35 @@ def make_mjx_plant(
     model: str | os.PathLike,
     *,
     kinematics: str | None = None,
-    end_effector: str = "end_effector",
+    end_effector: str = END_EFFECTOR,
     allow_constraints: bool = False,
+    actuators: str = "model",
     name: str | None = None,
 ) -> Plant:
-    """A ``Plant`` from an MJCF file path or an MJCF string (one that starts with '<').
+    """A ``Plant`` from an MJCF or URDF file path, or an MJCF or URDF string (one that starts
+    with '<').
 
     kinematics: name in ``KINEMATICS`` whose FK/IK to use (default: the model's custom text
     ``smrlc_kinematics``, else none); end_effector: site for the forward kinematics;
     allow_constraints: accept contacts, limits, equality and friction loss (simulation only: M,
-    the bias and the friction then do not account for all of q̈, and gradients are unreliable).
-    Raises ``MJCFError`` naming the problem. The same model and options give the same plant object
+    the bias and the friction then do not account for all of q̈, and gradients are unreliable);
+    actuators: 'model' (the model's own plain motors) or 'motors' (replace them, see the module
+    docstring). Raises ``MJCFError`` naming the problem. The same model and options give the same plant object
     (so experiments on it compare equal and share their compilation).
     """
+    if actuators not in ACTUATORS:
+        raise MJCFError(f"actuators = {actuators!r}; allowed: {list(ACTUATORS)}")
     text, where = _read(model)
-    return _build(text, where, kinematics, end_effector, allow_constraints, name)
+    return _build(text, where, kinematics, end_effector, allow_constraints, actuators, name)
 
 
 def plant_from_config(table: Mapping, *, base_dir: str | os.PathLike) -> Plant:
     """The plant of a config's [experiment] table with plant = 'mjx'.
 
     Reads ``model`` (path, relative to ``base_dir``, normally the config file's folder), and the
-    optional ``kinematics`` (string) and ``allow_constraints`` (bool). Raises ``MJCFError``
-    with the key in the message.
+    optional ``kinematics`` (string), ``allow_constraints`` (bool) and ``actuators`` ('model' or
+    'motors'). Raises ``MJCFError`` with the key in the message. Prints the model's ``notes`` on
+    stderr, once per plant.
     """
     if "model" not in table:
         raise MJCFError(
@@ -183,13 +221,24 @@ def plant_from_config(table: Mapping, *, base_dir: str | os.PathLike) -> Plant:
     allow = table.get("allow_constraints", False)
     if not isinstance(allow, bool):
         raise MJCFError(f"[experiment].allow_constraints = {allow!r} must be true or false")
+    acts = table.get("actuators", "model")
+    if acts not in ACTUATORS:
+        raise MJCFError(f"[experiment].actuators = {acts!r}; allowed: {list(ACTUATORS)}")
     p = Path(path)
     if not p.is_absolute():
         p = Path(base_dir) / p
     try:
-        return make_mjx_plant(p.resolve(), kinematics=kin, allow_constraints=allow)
+        plant = make_mjx_plant(p.resolve(), kinematics=kin, allow_constraints=allow, actuators=acts)
     except MJCFError as err:
         raise MJCFError(f"[experiment].model: {err}") from None
+    if plant not in _NOTED:
+        _NOTED.add(plant)
+        for note in describe(plant).notes:
+            print(f"smrlc: note: {Path(path).name}: {note}", file=sys.stderr)
+    return plant
+
+
+_NOTED: set[Plant] = set()
 
 
 def _read(model) -> tuple[str, str | None]:
@@ -197,43 +246,243 @@ def _read(model) -> tuple[str, str | None]:
     if isinstance(model, str) and model.lstrip().startswith("<"):
         return model, None
     p = Path(model)
+    kind = "URDF" if p.suffix.lower() == ".urdf" else "MJCF"
     if not p.is_file():
-        raise MJCFError(f"MJCF file {str(p)!r} does not exist")
+        raise MJCFError(f"{kind} file {str(p)!r} does not exist")
     try:
         return p.read_text(), str(p.resolve())
     except (OSError, UnicodeDecodeError) as err:
-        raise MJCFError(f"MJCF file {str(p)!r} cannot be read: {err}") from None
+        raise MJCFError(f"{kind} file {str(p)!r} cannot be read: {err}") from None
+
+
+def _is_urdf(text: str) -> bool:
+    """Whether the XML's root element is a URDF ``<robot>`` (malformed XML: False, MuJoCo's
+    parser then says what is wrong)."""
+    try:
+        return ET.fromstring(text).tag == "robot"
+    except ET.ParseError:
+        return False
 
 
 @functools.lru_cache(maxsize=32)
-def _build(text, where, kinematics, end_effector, allow_constraints, name) -> Plant:
-    label = where or "MJCF string"
+def _build(text, where, kinematics, end_effector, allow_constraints, actuators, name) -> Plant:
+    urdf = _is_urdf(text)
+    label = where or ("URDF string" if urdf else "MJCF string")
+    notes, effort = (), None
     try:
-        if where is None:
+        if urdf or actuators == "motors":
+            spec = (
+                mujoco.MjSpec.from_string(text) if where is None else mujoco.MjSpec.from_file(where)
+            )
+            notes, effort = _adapt(spec, urdf, actuators == "motors", end_effector)
+            m = spec.compile()
+        elif where is None:
             m = mujoco.MjModel.from_xml_string(text)
         else:
             m = mujoco.MjModel.from_xml_path(where)
     except ValueError as err:
         msg = " ".join(str(err).split())
-        raise MJCFError(f"{label} is not a valid MuJoCo model: {msg}") from None
-    info = _inspect(m, label, where, text, kinematics, end_effector, allow_constraints)
+        hint = ""
+        if urdf and "inertia must satisfy" in msg:
+            hint = (
+                " (a link's inertia is not physical; fix its <inertial>, or add <mujoco><compiler "
+                'balanceinertia="true"/></mujoco> to the URDF to let MuJoCo adjust it)'
+            )
+        raise MJCFError(f"{label} is not a valid MuJoCo model: {msg}{hint}") from None
+    info = _inspect(m, label, where, text, kinematics, end_effector, allow_constraints, actuators)
+    info = dataclasses.replace(info, notes=tuple(notes), effort_limit=effort)
     model_name = bytes(m.names).split(b"\0")[0].decode() or "model"  # <mujoco model="...">
     plant = _plant(m, info, name or f"mjx:{model_name}")
     _DESCRIPTIONS[plant] = info
     return plant
 
 
+def _limited(flag, rng, autolimits) -> bool:
+    """Whether an MjSpec ``limited``-style flag (with its range) is on after compilation."""
+    if flag == mujoco.mjtLimited.mjLIMITED_AUTO:
+        return bool(autolimits) and rng[0] < rng[1]
+    return flag == mujoco.mjtLimited.mjLIMITED_TRUE
+
+
+def _actuator_kind(a) -> str:
+    """'motor', 'position servo', 'velocity servo' or 'general actuator' (an MjsActuator)."""
+    G, B, D = mujoco.mjtGain, mujoco.mjtBias, mujoco.mjtDyn
+    if a.dyntype != D.mjDYN_NONE or a.gaintype != G.mjGAIN_FIXED:
+        return "general actuator"
+    if a.biastype == B.mjBIAS_NONE:
+        return "motor"
+    if a.biastype == B.mjBIAS_AFFINE and a.biasprm[0] == 0:
+        if a.biasprm[1] < 0:
+            return "position servo"
+        if a.biasprm[1] == 0 and a.biasprm[2] < 0:
+            return "velocity servo"
+    return "general actuator"
+
+
+def _fmt(values) -> str:
+    return "(" + ", ".join(f"{v:g}" for v in values) + ")"
+
+
+def _adapt(spec, urdf: bool, motors: bool, end_effector: str) -> tuple[list[str], tuple | None]:
+    """Edit a parsed model (MjSpec) in place: the URDF import's mesh and site fixes, and with
+    ``motors`` the conventions of this module (see its docstring). Returns (notes, the effort
+    limit per joint in joint order or None)."""
+    notes: list[str] = []
+    if urdf:
+        _drop_unreadable_meshes(spec, notes)
+        if not any(s.name == end_effector for s in spec.sites):
+            _add_tip_site(spec, end_effector, notes)
+    if not motors:
+        return notes, None
+    J, mjTrn = mujoco.mjtJoint, mujoco.mjtTrn
+    auto = spec.compiler.autolimits
+    driven = [j for j in spec.joints if j.type in (J.mjJNT_HINGE, J.mjJNT_SLIDE)]
+    limit: dict[str, float] = {}
+    for j in driven:  # the joint's own actuator force range (a URDF's <limit effort>)
+        if _limited(j.actfrclimited, j.actfrcrange, auto):
+            limit[j.name] = float(min(abs(j.actfrcrange[0]), abs(j.actfrcrange[1])))
+        j.actfrclimited = mujoco.mjtLimited.mjLIMITED_FALSE
+    removed = []
+    for a in list(spec.actuators):
+        removed.append(f"{a.name or '(unnamed)'} ({_actuator_kind(a)})")
+        if a.trntype == mjTrn.mjTRN_JOINT and a.target not in limit:
+            gear = abs(float(a.gear[0]))
+            if _limited(a.forcelimited, a.forcerange, auto):
+                limit[a.target] = gear * float(min(abs(a.forcerange[0]), abs(a.forcerange[1])))
+            elif _actuator_kind(a) == "motor" and _limited(a.ctrllimited, a.ctrlrange, auto):
+                lo, hi = (abs(float(x)) for x in a.ctrlrange)
+                limit[a.target] = gear * abs(float(a.gainprm[0])) * min(lo, hi)
+        spec.delete(a)
+    for j in driven:
+        spec.add_actuator(
+            name=j.name,
+            target=j.name,
+            trntype=mjTrn.mjTRN_JOINT,
+            ctrllimited=mujoco.mjtLimited.mjLIMITED_FALSE,
+            forcelimited=mujoco.mjtLimited.mjLIMITED_FALSE,
+        )
+    what = f"replaced the model's actuators {removed}" if removed else "the model has no actuators"
+    notes.append(
+        f"{what}: added one plain motor of gear 1 per joint ({len(driven)}), "
+        "so u is the joint torque (N·m) or force (N)"
+    )
+    ranges = []
+    for j in driven:
+        if _limited(j.limited, j.range, auto):
+            ranges.append(f"{j.name} [{j.range[0]:g}, {j.range[1]:g}]")
+        j.limited = mujoco.mjtLimited.mjLIMITED_FALSE
+    if ranges:
+        notes.append(
+            "joint limits removed (MuJoCo enforces them by constraint forces, outside Eq. 1); "
+            "keep the trajectory inside the ranges: " + ", ".join(ranges)
+        )
+    opt = spec.option
+    if spec.geoms and not opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT:
+        notes.append('contacts disabled (<flag contact="disable"/>)')
+    opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_EULERDAMP
+    opt.integrator = mujoco.mjtIntegrator.mjINT_EULER
+    order = [
+        mujoco.mj_id2name(spec.compile(), mujoco.mjtObj.mjOBJ_JOINT, i)
+        for i in range(len(spec.joints))
+    ]
+    by_name = {j.name: j for j in spec.joints}
+    loss = np.array([float(by_name[n].frictionloss) for n in order])
+    have = {n.name for n in spec.numerics}
+    if np.any(loss > 0):
+        if COULOMB_NUMERIC in have:
+            notes.append(
+                f"frictionloss {_fmt(loss)} set to 0; the model's {COULOMB_NUMERIC} is used"
+            )
+        else:
+            spec.add_numeric(name=COULOMB_NUMERIC, data=loss.tolist(), size=len(loss))
+            notes.append(
+                f"frictionloss {_fmt(loss)} moved to the smooth Coulomb friction F_c "
+                f"({COULOMB_NUMERIC}), tanh speed v_s = "
+                + ("the model's" if VS_NUMERIC in have else f"{DEFAULT_V_S:g} (assumed)")
+            )
+        for j in spec.joints:
+            j.frictionloss = 0.0
+    elif COULOMB_NUMERIC not in have:
+        notes.append(f"no Coulomb friction given ({COULOMB_NUMERIC}): F_c = 0 assumed")
+    notes.append(
+        f"integrator Euler without eulerdamp; the model's timestep ({opt.timestep:g} s) is used "
+        "only by mj_step, the plant integrates with the experiment's dt and substeps"
+    )
+    if len(limit) == len(driven) and driven:
+        effort = tuple(limit[n] for n in order)
+        notes.append(
+            f"torque limits from the model {_fmt(effort)}: the default of "
+            "[controller].torque_limit (|u| ≤ u_max, applied by the controller, not the plant)"
+        )
+        return notes, effort
+    if limit:
+        notes.append(
+            f"torque limits for some joints only ({sorted(limit)}): not used; give "
+            "[controller].torque_limit for every joint"
+        )
+    return notes, None
+
+
+def _drop_unreadable_meshes(spec, notes: list[str]) -> None:
+    """Delete meshes (and the geoms that use them) whose file is missing or in a format MuJoCo
+    does not read: a URDF's collision meshes are not needed for the dynamics."""
+    base = Path(spec.modelfiledir or ".") / (spec.meshdir or "")
+    dropped = []
+    for mesh in list(spec.meshes):
+        f = base / mesh.file
+        why = None
+        if f.suffix.lower() not in MESH_FORMATS:
+            why = f"format {f.suffix or '(none)'} not read by MuJoCo"
+        elif not f.is_file():
+            why = "file missing"
+        if why is None:
+            continue
+        users = [g for g in spec.geoms if g.meshname == mesh.name]
+        for g in users:
+            spec.delete(g)
+        dropped.append(f"{mesh.file} ({why}; {len(users)} geom{'s' * (len(users) != 1)})")
+        spec.delete(mesh)
+    if dropped:
+        notes.append(
+            "dropped meshes MuJoCo cannot read (the dynamics use the links' <inertial>): "
+            + ", ".join(dropped)
+        )
+
+
+def _add_tip_site(spec, end_effector: str, notes: list[str]) -> None:
+    """A site at the origin of the tip link of a serial chain (the one body without children);
+    none where the tree branches."""
+    leaves = [b for b in spec.bodies if b.name != "world" and not b.bodies]
+    if len(leaves) != 1 or any(len(b.bodies) > 1 for b in spec.bodies):
+        notes.append(
+            f"no {end_effector!r} site added (the tree branches): the plant has no forward "
+            "kinematics; paths must be joint-space"
+        )
+        return
+    leaves[0].add_site(name=end_effector)
+    notes.append(f"site {end_effector!r} added at the origin of the tip link {leaves[0].name!r}")
+
+
 def _name(m, obj, i) -> str:
     return mujoco.mj_id2name(m, obj, i) or ""
 
 
-def _inspect(m, label, where, text, kinematics, end_effector, allow_constraints) -> MJXModel:
+def _inspect(
+    m, label, where, text, kinematics, end_effector, allow_constraints, actuators="model"
+) -> MJXModel:
     """Read joint order, actuator map and units from the model; reject what Eq. 1 cannot hold."""
     J = mujoco.mjtJoint
     obj = mujoco.mjtObj
 
     def fail(msg):
         raise MJCFError(f"{label}: {msg}")
+
+    motors_hint = (
+        ""
+        if actuators == "motors"
+        else ', or set [experiment].actuators = "motors" (make_mjx_plant(..., actuators="motors")) to '
+        "replace the model's actuators by one torque motor per joint"
+    )
 
     jnames = [_name(m, obj.mjOBJ_JOINT, j) or f"joint{j}" for j in range(m.njnt)]
     if m.njnt == 0:
@@ -255,7 +504,10 @@ def _inspect(m, label, where, text, kinematics, end_effector, allow_constraints)
     for a in range(m.nu):
         aname = _name(m, obj.mjOBJ_ACTUATOR, a) or f"actuator{a}"
         if m.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT:
-            fail(f"actuator {aname!r} does not act on a joint (only joint motors are supported)")
+            fail(
+                f"actuator {aname!r} does not act on a joint (only joint motors are supported)"
+                + motors_hint
+            )
         plain = (
             m.actuator_dyntype[a] == mujoco.mjtDyn.mjDYN_NONE
             and m.actuator_gaintype[a] == mujoco.mjtGain.mjGAIN_FIXED
@@ -265,6 +517,7 @@ def _inspect(m, label, where, text, kinematics, end_effector, allow_constraints)
             fail(
                 f"actuator {aname!r} is not a plain motor (it has dynamics, a bias or a "
                 "non-fixed gain, e.g. a position servo): the controller commands forces; use <motor>"
+                + motors_hint
             )
         j = int(m.actuator_trnid[a, 0])
         if act_of_joint[j] >= 0:
@@ -275,7 +528,7 @@ def _inspect(m, label, where, text, kinematics, end_effector, allow_constraints)
         if act_of_joint[j] < 0:
             fail(
                 f"joint {jnames[j]!r} is not driven by any actuator: every joint is controlled, "
-                f'so add <motor joint="{jnames[j]}"/> to <actuator>'
+                f'so add <motor joint="{jnames[j]}"/> to <actuator>' + motors_hint
             )
     joint_of_act = np.argsort(act_of_joint)
 
