@@ -40,6 +40,9 @@ from smrlc_jax.validate import ConfigError, check_keys, choice, number, numeric_
 DATA_DIR = Path(__file__).resolve().parent / "data"
 EXPERIMENTS_DIR = DATA_DIR / "experiments"
 DEFAULT_CONFIG = EXPERIMENTS_DIR / "rtz_circle.toml"
+MODEL_PLANTS = ("mjx", "chain")
+"""Plants built from a model file ([experiment].model): MJX (``plants/mjx.py``) or the closed-form
+serial chain of the same model (``plants/chain.py``)."""
 
 
 SECTIONS = {
@@ -51,7 +54,7 @@ SECTIONS = {
         "dtype",
         "seed",
         "divergence_threshold",
-        "model",  # the keys below: plant = "mjx" only
+        "model",  # the keys below: plant = "mjx" or "chain" only
         "kinematics",
         "allow_constraints",
         "actuators",
@@ -168,6 +171,10 @@ def _mjx_plant(ex: dict, base_dir: Path):
             "pip install -e '.[mjx]'"
         ) from None
     try:
+        if ex.get("plant") == "chain":
+            from smrlc_jax.plants import chain
+
+            return chain.plant_from_config(ex, base_dir=base_dir)
         return mjx.plant_from_config(ex, base_dir=base_dir)
     except mjx.MJCFError as err:
         raise ConfigError(str(err)) from None
@@ -191,14 +198,14 @@ def from_dict(raw: dict, name: str = "config", base_dir: str | Path = ".") -> Co
             _check_keys(sec, raw[sec], allowed)
     ex, tm, lr, ct = (raw.get(s, {}) for s in ("experiment", "timing", "learning", "controller"))
 
-    if ex.get("plant") == "mjx":
+    if ex.get("plant") in MODEL_PLANTS:
         plant = _mjx_plant(ex, Path(base_dir))
-        plant_name = "mjx"
+        plant_name = ex["plant"]
     else:
         mjx_keys = sorted({"model", "kinematics", "allow_constraints", "actuators"} & set(ex))
         if mjx_keys:
-            raise ConfigError(f"[experiment].{mjx_keys[0]} is only for plant = 'mjx'")
-        plant_name = _choice("experiment", "plant", ex.get("plant", "rtz"), [*PLANTS, "mjx"])
+            raise ConfigError(f"[experiment].{mjx_keys[0]} is only for plant = 'mjx' or 'chain'")
+        plant_name = _choice("experiment", "plant", ex.get("plant", "rtz"), [*PLANTS, *MODEL_PLANTS])
         plant = PLANTS[plant_name]
     kind, path = _path_from(raw.get("trajectory", {}))
 
@@ -262,10 +269,11 @@ def from_dict(raw: dict, name: str = "config", base_dir: str | Path = ".") -> Co
                 f"[controller].torque_limit has {len(tl)} entries; give {plant.n_dof} (one per joint) or one"
             )
         torque_limit = tuple(_num("controller", "torque_limit", x, positive=True) for x in tl)
-    elif plant_name == "mjx":  # the model's effort limits, where actuators = "motors" found them
-        from smrlc_jax.plants import mjx
+    elif plant_name in MODEL_PLANTS:  # the model's effort limits, where actuators = "motors" found them
+        from smrlc_jax.plants import chain, mjx
 
-        torque_limit = mjx.describe(plant).effort_limit
+        info = chain.describe(plant).info if plant_name == "chain" else mjx.describe(plant)
+        torque_limit = info.effort_limit
     delay = tm.get("delay", True)
     if not isinstance(delay, bool):
         raise ConfigError(f"[timing].delay = {delay!r} must be true or false")
@@ -328,13 +336,13 @@ def from_dict(raw: dict, name: str = "config", base_dir: str | Path = ".") -> Co
             "plant": plant_name,
             **(
                 {"model": str((Path(base_dir) / ex["model"]).resolve())}
-                if plant_name == "mjx"
+                if plant_name in MODEL_PLANTS
                 else {}
             ),
             **{
                 k: ex[k]
                 for k in ("kinematics", "allow_constraints", "actuators")
-                if k in ex and plant_name == "mjx"
+                if k in ex and plant_name in MODEL_PLANTS
             },
             "controller": exp.controller,
             "periods": exp.periods,

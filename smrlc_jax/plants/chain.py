@@ -220,21 +220,26 @@ def make_chain_plant(
     model: str | os.PathLike | mujoco.MjModel,
     *,
     kinematics: str | None = None,
-    end_effector: str = "end_effector",
+    end_effector: str = pmjx.END_EFFECTOR,
+    actuators: str = "model",
     name: str | None = None,
 ) -> Plant:
     """A closed-form ``Plant`` of a serial arm: ``model`` an MJCF (or URDF) path, an MJCF string
     (starting with '<'), or a compiled ``mujoco.MjModel``.
 
-    kinematics, end_effector: as for ``plants.mjx.make_mjx_plant`` (borrowed analytic FK/IK, or
-    the site's position). Parameters: ``MJXParams`` with the model's defaults (the MJX plant's, so
+    kinematics, end_effector, actuators: as for ``plants.mjx.make_mjx_plant`` (borrowed analytic
+    FK/IK or the site's position; 'motors' for one plain motor per joint, which a URDF needs). Parameters: ``MJXParams`` with the model's defaults (the MJX plant's, so
     mismatch and sweeps that act on them work on both). Raises ``MJCFError`` naming the problem;
     the same model and options give the same plant object.
     """
     if isinstance(model, mujoco.MjModel):
+        if actuators != "model":
+            raise MJCFError("actuators = 'motors' needs the model's file, not a compiled MjModel")
         info = _inspect_compiled(model, kinematics, end_effector)
     else:
-        mjx_plant = pmjx.make_mjx_plant(model, kinematics=kinematics, end_effector=end_effector)
+        mjx_plant = pmjx.make_mjx_plant(
+            model, kinematics=kinematics, end_effector=end_effector, actuators=actuators
+        )
         info = pmjx.describe(mjx_plant)
     return _from_info(info, name)
 
@@ -246,7 +251,8 @@ def from_mjx(plant: Plant, name: str | None = None) -> Plant:
 
 def plant_from_config(table: Mapping, *, base_dir: str | os.PathLike) -> Plant:
     """The plant of a config's [experiment] table with plant = 'chain': the keys of
-    ``plants.mjx.plant_from_config`` (``model``, ``kinematics``) but no constraints."""
+    ``plants.mjx.plant_from_config`` (``model``, ``kinematics``, ``actuators``) but no
+    constraints."""
     if "model" not in table:
         raise MJCFError(
             "[experiment].model is missing: plant = 'chain' needs the robot's MJCF (or URDF) "
