@@ -12,11 +12,14 @@ without ``--force``:
   ``gains``, ``delta_train``, the loss's terms, ``accepted``, ``learning_rate``, ``wall_s``);
 - ``tuned.toml``: the complete experiment config with the tuned gains (``smrlc simulate
   --config`` and ``smrlc bound --config`` accept it as it is);
-- ``summary.json``: before / after (initial, tuned, random search) on the training and the
+- ``summary.json``: before / after (initial, tuned, each baseline) on the training and the
   held-out batch with the user's law, the bound before and after, wall times, the gradient cost
-  as a multiple of a forward pass, the random-search comparison, provenance;
-- ``random_search.json``: the baseline's candidates (when run);
-- ``loss.png``, ``gains.png``, ``per_period.png`` (and ``random_search.png``).
+  as a multiple of a forward pass, the baselines' comparison (``baselines``: compute, best
+  training and held-out loss per method), provenance;
+- ``<method>_search.json``: each baseline's candidates (``[tune.baseline].methods``:
+  ``smrlc_jax.baselines``);
+- ``loss.png``, ``gains.png``, ``per_period.png`` and the loss against compute of every method:
+  ``random_search.png`` (the random search alone, the default) or ``baselines.png``.
 
 While it runs, ``partial/tune_state.npz`` keeps the optimiser's state, the history and the
 accepted gains after every step (atomically); after Ctrl-C (which stops after the current step)
