@@ -5,7 +5,8 @@ One vocabulary across TOML, CLI and Python, from the paper. Sections and keys:
 [experiment]  name, plant, controller, periods, dtype, seed, divergence_threshold
 [timing]      dt, substeps, integrator, a, delay
 [trajectory]  kind (circle | square | joint_cosine) and its fields (T, radius/side, center,
-              plane, v_max; or q0, amplitude)
+              plane, v_max; or q0, amplitude); or joint_csv | cartesian_csv, rows from a CSV
+              file (``smrlc_jax.paths``: file, T, close, blend, v_max, a_max, ...)
 [learning]    law, N, kernel_slope, kernel_span, shape, n_harmonics
 [controller]  reaching, smc_scaling
 [gains]       Lambda, Gamma, K, Q, K_L, delta (per-joint lists or scalars)
@@ -132,10 +133,16 @@ def _params_from(section: str, table: dict, defaults) -> Any:
     return type(defaults)(**out)
 
 
-def _path_from(table: dict):
+def _path_from(table: dict, plant, base_dir: Path):
+    """(kind, path, resolved [trajectory] table)."""
+    from smrlc_jax import paths
+
     t = dict(table)
     kind = t.pop("kind", "circle")
-    _choice("trajectory", "kind", kind, traj.TRAJECTORIES)
+    _choice("trajectory", "kind", kind, [*traj.TRAJECTORIES, *paths.KEYS])
+    if kind in paths.KEYS:  # rows from a CSV file (relative to the config file)
+        path, resolved = paths.from_table(kind, t, plant, base_dir)
+        return kind, path, resolved
     cls = traj.TRAJECTORIES[kind]
     names = {f.name for f in dataclasses.fields(cls)}
     _check_keys("trajectory", t, names)
@@ -159,7 +166,11 @@ def _path_from(table: dict):
         path.validate()
     except ValueError as err:
         raise ConfigError(f"[trajectory]: {err}") from None
-    return kind, path
+    resolved = {
+        "kind": kind,
+        **{k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(path).items()},
+    }
+    return kind, path, resolved
 
 
 def _mjx_plant(ex: dict, base_dir: Path):
@@ -207,7 +218,7 @@ def from_dict(raw: dict, name: str = "config", base_dir: str | Path = ".") -> Co
             raise ConfigError(f"[experiment].{mjx_keys[0]} is only for plant = 'mjx' or 'chain'")
         plant_name = _choice("experiment", "plant", ex.get("plant", "rtz"), [*PLANTS, *MODEL_PLANTS])
         plant = PLANTS[plant_name]
-    kind, path = _path_from(raw.get("trajectory", {}))
+    kind, path, traj_resolved = _path_from(raw.get("trajectory", {}), plant, Path(base_dir))
 
     dt = _num("timing", "dt", tm.get("dt", 1e-3), positive=True)
     a = _num("timing", "a", tm.get("a", 5), positive=True, integer=True)
@@ -357,13 +368,7 @@ def from_dict(raw: dict, name: str = "config", base_dir: str | Path = ".") -> Co
             "a": a,
             "delay": delay,
         },
-        "trajectory": {
-            "kind": kind,
-            **{
-                k: list(v) if isinstance(v, tuple) else v
-                for k, v in dataclasses.asdict(path).items()
-            },
-        },
+        "trajectory": traj_resolved,
         "learning": {
             "law": learning.law,
             "N": learning.N,

@@ -178,6 +178,9 @@ def simulation_record(cfg, result, *, wall_s: float | None = None) -> dict:
     }
     if exp.plant.forward_kinematics is not None:
         rec["per_period"]["ee_max_error_mm"] = ee
+    info = getattr(exp.path, "info", ())  # a path from data: what reading it found
+    if info:
+        rec["trajectory"] = dict(info)
     if wall_s is not None:
         rec["wall_s"] = wall_s
     return _jsonable(rec)

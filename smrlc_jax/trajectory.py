@@ -143,22 +143,16 @@ TRAJECTORIES = {"circle": Circle, "square": Square, "joint_cosine": JointCosine}
 
 
 def _joint_path(path, plant):
-    if isinstance(path, JointCosine):
+    if hasattr(path, "joints"):  # a joint-space path (JointCosine, paths.JointSpline)
         return path.joints
     if plant.inverse_kinematics is None:
         raise ValueError(f"plant {plant.name!r} has no inverse kinematics; use a joint-space path")
     return lambda t: plant.inverse_kinematics(path.position(t))
 
 
-@functools.lru_cache(maxsize=64)
-def reference(path, plant, dt: float) -> Reference:
-    """Tabulate q_d, q̇_d, q̈_d over one period at t_k = k·dt, k = 0..S−1 (float64 NumPy).
-
-    Raises ``ValueError`` when T is not a whole number of dt, or when the path in joint space
-    is not T-periodic (position and velocity at T must equal those at 0).
-    """
-    path.validate()
-    S = steps_per_period(path.T, dt)
+def _autodiff_tables(path, plant, S: int, dt: float):
+    """t (S,), q_d, q̇_d, q̈_d (S, n) at t_k = k·dt and q_d(T), q̇_d(T) (n,), by forward-mode
+    autodiff of t ↦ q_d(t) in float64."""
     with jax.enable_x64(True), jax.ensure_compile_time_eval():
         f = _joint_path(path, plant)
 
@@ -174,6 +168,24 @@ def reference(path, plant, dt: float) -> Reference:
         # jitted: evaluated eagerly, the nested jvp compiles each of its ~50 ops on its own (1.2 s)
         qT, qdT, _ = jax.jit(derivs)(jnp.asarray(path.T, dtype=jnp.float64))
         q, qd, qdd, qT, qdT = (np.asarray(x) for x in (q, qd, qdd, qT, qdT))
+    return np.asarray(t), q, qd, qdd, qT, qdT
+
+
+@functools.lru_cache(maxsize=64)
+def reference(path, plant, dt: float) -> Reference:
+    """Tabulate q_d, q̇_d, q̈_d over one period at t_k = k·dt, k = 0..S−1 (float64 NumPy).
+
+    Raises ``ValueError`` when T is not a whole number of dt, or when the path in joint space
+    is not T-periodic (position and velocity at T must equal those at 0).
+    """
+    path.validate()
+    S = steps_per_period(path.T, dt)
+    if hasattr(path, "tabulate"):  # closed-form derivatives in NumPy (paths.JointSpline)
+        t = np.arange(S, dtype=np.float64) * dt
+        q, qd, qdd = path.tabulate(t)
+        qT, qdT, _ = (x[0] for x in path.tabulate(np.asarray([path.T], dtype=np.float64)))
+    else:
+        t, q, qd, qdd, qT, qdT = _autodiff_tables(path, plant, S, dt)
     if q.shape[1] != plant.n_dof:
         raise ValueError(
             f"trajectory gives {q.shape[1]} joints, plant {plant.name!r} has {plant.n_dof}"
@@ -186,7 +198,7 @@ def reference(path, plant, dt: float) -> Reference:
             "the reference is not T-periodic: q_d(T) − q_d(0) = "
             f"{(qT - q[0]).tolist()}, q̇_d(T) − q̇_d(0) = {(qdT - qd[0]).tolist()}"
         )
-    return Reference(q=q, qd=qd, qdd=qdd, t=np.asarray(t))
+    return Reference(q=q, qd=qd, qdd=qdd, t=t)
 
 
 def steps_per_period(T: float, dt: float) -> int:
