@@ -165,6 +165,23 @@ def main(argv=None) -> int:
 
     from smrlc_jax.results import provenance, write_json
 
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+
+    def record(rows, done):
+        result = {
+            "benchmark": "bench_baselines",
+            "argv": sys.argv[1:] if argv is None else list(argv),
+            "sizes": sizes,
+            "complete": done,
+            "device": str(jax.devices()[0]),
+            "runs": rows,
+            "ranking": ranking(rows),
+            "provenance": provenance(),
+        }
+        write_json(out, result)
+        return result
+
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_baselines_") as tmp:
         if a.work:
@@ -182,20 +199,9 @@ def main(argv=None) -> int:
                     + f" ({row['wall_s']:.0f} s)",
                     flush=True,
                 )
-    rank = ranking(rows)
-    print(table(rank))
-    result = {
-        "benchmark": "bench_baselines",
-        "argv": sys.argv[1:] if argv is None else list(argv),
-        "sizes": sizes,
-        "device": str(jax.devices()[0]),
-        "runs": rows,
-        "ranking": rank,
-        "provenance": provenance(),
-    }
-    out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    write_json(out, result)
+                record(rows, False)  # after every run: an interrupted benchmark keeps its rows
+    result = record(rows, True)
+    print(table(result["ranking"]))
     print(f"wrote {out}")
     return 0
 

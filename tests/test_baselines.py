@@ -116,6 +116,55 @@ def test_seeds_are_drawn_from_the_run_seed():
     assert baselines.method_seed(8, "bo") != s["bo"]
 
 
+def test_comparison_figure_record_and_table_from_given_histories(tmp_path):
+    """The figure, summary.json's record and the printed table from made-up histories (no
+    simulation): every method appears with its compute and its losses."""
+    from types import SimpleNamespace
+
+    from smrlc_jax import cli_tune
+
+    cfg, _ = _tiny_tuning(tmp_path, baseline={"methods": ["random", "cmaes", "bo"]})
+    setup = cli_tune.read_setup(cfg)
+    res = SimpleNamespace(
+        steps=3,
+        history=[
+            {"step": i, "accepted": True, "loss": 3.0 - i, "user_law_loss": None} for i in range(3)
+        ],  # fmt: skip
+    )
+    res.history[-1]["user_law_loss"] = 1.5
+    gains = tune.Gains(*([np.ones(3)] * len(tune.GAIN_NAMES)))
+    hist = lambda ls: [{"loss": v, "best": min(ls[: i + 1])} for i, v in enumerate(ls)]
+    searches = {
+        "random": tune.SearchResult(gains, 2.0, hist([3.0, 2.0, 2.5, 2.2]), 0.1),
+        "cmaes": tune.SearchResult(gains, 1.8, hist([3.0, 2.4, 1.8, 1.9]), 0.1),
+        "bo": tune.SearchResult(gains, 1.2, hist([3.0, 1.2, 2.0, 2.1]), 0.1),
+    }
+    evs = {
+        b: {"after": {"loss": 1.0 + d}, "random_search": {"loss": 2.0 + d},
+            "cmaes": {"loss": 1.8 + d}, "bo": {"loss": 1.2 + d}}
+        for b, d in (("train", 0.0), ("heldout", 0.1))
+    }  # fmt: skip
+    rec = cli_tune._baselines_record(setup, res, evs, searches, 4.0, 12)
+    assert rec["gradient"]["compute_forward_passes"] == 3 * 4.0 + 1  # + its selection pass
+    assert rec["budget_forward_passes"] == 12
+    assert [rec[m]["heldout_loss"] for m in ("random", "cmaes", "bo")] == pytest.approx(
+        [2.1, 1.9, 1.3]
+    )
+    assert rec["cmaes"]["generator_seed"] == baselines.method_seed(setup.baseline_seed, "cmaes")
+    text = cli_tune.format_baselines(rec)
+    for name, line in zip(
+        ("gradient", "random search", "CMA-ES", "BO (TPE)"), text.splitlines()[2:], strict=True
+    ):
+        assert line.split()[0] == name.split()[0], text
+    assert text.splitlines()[-1].split()[-3:] == ["4", "1.2", "1.3"]
+    path = cli_tune._search_plot(tmp_path, setup, res, searches, 4.0, "surrogate", True)
+    assert path.name == "baselines.png" and path.stat().st_size > 0
+    one = cli_tune._search_plot(
+        tmp_path, setup, res, {"random": searches["random"]}, 4.0, "x", False
+    )
+    assert one.name == "random_search.png" and one.stat().st_size > 0
+
+
 @pytest.mark.slow
 def test_tune_with_all_three_baselines_writes_summary_figure_and_table(tmp_path, capsys):
     cfg, _ = _tiny_tuning(tmp_path, baseline={"methods": ["random", "cmaes", "bo"]}, steps=3)
