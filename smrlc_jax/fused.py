@@ -73,8 +73,9 @@ def unsupported(exp: Experiment, disturbance: Disturbance | None = None) -> list
     if not exp.plant.per_joint:
         problems.append(
             f"plant = {exp.plant.name!r}: the fused kernel runs plants written per joint "
-            "(Plant.per_joint: rtz, planar2 and their Lagrangian forms, with or without a Stribeck "
-            "term); MJX plants and M(q) functions not written per joint run on backend='xla'"
+            "(Plant.per_joint: rtz, planar2 and their Lagrangian forms, the chain plants of a "
+            "model file, with or without a Stribeck term); MJX plants and M(q) functions not "
+            "written per joint run on backend='xla'"
         )
     if exp.trace:
         problems.append("trace = True: the fused kernel returns per-period metrics only")
@@ -94,7 +95,8 @@ def check_supported(
     """Raise ``ValueError`` naming every option the fused kernel does not support (no compute).
 
     Supported: the plants written per joint (``Plant.per_joint``: the R-θ-Z robot and the
-    two-link arm in closed form and as Lagrangian plants, any with a Stribeck term); every
+    two-link arm in closed form and as Lagrangian plants, the serial arms of
+    ``plants.chain.make_chain_plant``, any with a Stribeck term); every
     controller, reaching law, learning law (banded or dense) and robust
     option; the one-sample delay; both integrators with any substeps; torque limits; every
     disturbance and sensor model of ``smrlc_jax.disturbance`` (at most ``MAX_STEPS`` torque
