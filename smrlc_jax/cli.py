@@ -332,6 +332,10 @@ def cmd_simulate(args) -> int:
     print(
         f"{cfg.name}: {exp.controller} on {exp.plant.name}, {exp.periods} periods of {exp.T} s, dt = {exp.dt} s"
     )
+    if "trajectory" in rec:  # a path from data (smrlc_jax.paths)
+        from smrlc_jax.paths import summary
+
+        print(summary(rec["trajectory"]))
     print(format_table(rec))
     write_json(out, rec)
     print(f"wrote {out} ({wall:.1f} s, compile included)")

@@ -584,9 +584,8 @@ def from_table(kind: str, table: dict, plant, base_dir) -> tuple[JointSpline, di
         col_names, units = list(plant.joint_names), list(plant.joint_units)
     else:
         with jax.enable_x64(True):
-            m = jax.eval_shape(plant.forward_kinematics, jnp.zeros(plant.n_dof, jnp.float64)).shape[
-                0
-            ]
+            q_any = jax.ShapeDtypeStruct((plant.n_dof,), jnp.float64)
+            m = jax.eval_shape(plant.forward_kinematics, q_any).shape[0]  # coordinates of FK
         cols = cartesian_columns(header, plant, m, label)
         col_names, units = list(_CARTESIAN[:m]), ["m"] * m
     t, y = values[:, cols[0]], values[:, cols[1:]]
@@ -634,3 +633,20 @@ def from_table(kind: str, table: dict, plant, base_dir) -> tuple[JointSpline, di
     if kind == "cartesian_csv":
         resolved.update(ik_tol=ik_tol, sigma_min=sigma_min, **({"q0": q0} if q0 else {}))
     return path, resolved
+
+
+def summary(info: dict) -> str:
+    """One line on a path read from data (the ``info`` of a ``JointSpline`` as a dict)."""
+    how = {"exact": "closed by its last row", "blend": "closed by a blend"}[info["close"]]
+    if "closing_gap" not in info:
+        how = "closed over the time to T"
+    out = (
+        f"path: {Path(info['source']).name}, {info['waypoints']} waypoints over T = "
+        f"{_fmt(info['T'])} s, {how}"
+    )
+    if "ik_max_residual_m" in info:
+        out += (
+            f"; IK residual ≤ {info['ik_max_residual_m']:.2g} m, smallest singular value "
+            f"{_fmt(info['ik_min_singular_value'])}"
+        )
+    return out

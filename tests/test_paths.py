@@ -334,6 +334,7 @@ def test_shipped_example_runs_and_the_error_falls(tmp_path, name, capsys):
     cfg = ROOT / "data" / "experiments" / f"{name}.toml"
     argv = ["simulate", "--config", str(cfg), "--periods", "3", "--out", str(out), "--no-figures"]
     assert main([*argv, "--quiet"]) == 0, capsys.readouterr().err
+    assert f"path: {name.replace('_csv', '')}" in capsys.readouterr().out
     rec = json.loads(out.read_text())
     ee = rec["per_period"]["ee_max_error_mm"]
     assert ee[0] > ee[1] > ee[2] and ee[2] < 0.5 * ee[0], ee
