@@ -247,7 +247,7 @@ def read_rows(path: Path, label: str):
 
     Blank lines and lines starting with '#' are skipped. label: how messages name the file."""
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")  # a spreadsheet's byte-order mark dropped
     except FileNotFoundError:
         raise ConfigError(f"{label}: no such file ({path})") from None
     except (OSError, UnicodeDecodeError) as err:
@@ -258,6 +258,11 @@ def read_rows(path: Path, label: str):
         if not any(cells) or cells[0].startswith("#"):
             continue
         if header is None:
+            if len(cells) == 1 and (";" in cells[0] or "\t" in cells[0]):
+                raise ConfigError(
+                    f"{label}: the header {cells[0]!r} is one column: separate the columns by "
+                    "commas"
+                )
             header = cells
             dup = sorted({c for c in header if header.count(c) > 1})
             if dup:

@@ -236,6 +236,9 @@ BAD_JOINT = [
      "2 waypoint(s) per period; give at least 4"),
     ("t,q1,q2,q3\n0,1,0.3,0.1\n", {}, "1 waypoint(s); give at least 4"),
     ("# nothing\n", {}, "the file is empty"),
+    (GOOD_JOINT.replace(",", ";"), {}, "the header 't;q1;q2;q3' is one column: separate the columns by commas"),
+    ("\ufeff" + GOOD_JOINT, {"v_max": 0.001}, "joint theta reaches"),  # the BOM is not in 't'
+    (GOOD_JOINT.replace("0,1,0.3,0.1", "0,1,,0.1", 1), {}, "line 2, column q2: '' is not a number"),
     (GOOD_JOINT, {"v_max": [1.0, 0.01, 1.0]},
      "[trajectory].v_max: joint R reaches |q̇| = 0.0"),
     (GOOD_JOINT, {"a_max": 0.1}, "[trajectory].a_max: joint theta reaches |q̈| = 1.2 rad/s² at t = 0 s, above its limit 0.1"),
