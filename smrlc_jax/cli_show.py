@@ -104,9 +104,12 @@ def show_simulate(rec: dict) -> str:
         f"{name}: {rec.get('controller', '?')}, {rec['periods']} periods of "
         f"{rec.get('period_s', '?')} s, dt = {rec.get('dt', '?')} s"
     )
-    return "\n".join(
-        [head, format_table(rec), _provenance_line(rec.get("versions"), rec.get("seed"))]
-    )
+    lines = [head, format_table(rec), _provenance_line(rec.get("versions"), rec.get("seed"))]
+    if isinstance(rec.get("trajectory"), dict):  # a path from data (smrlc_jax.paths)
+        from smrlc_jax.paths import summary
+
+        lines.insert(1, summary(rec["trajectory"]))
+    return "\n".join(lines)
 
 
 def _last_ee(rec: dict) -> str:

@@ -641,17 +641,18 @@ def from_table(kind: str, table: dict, plant, base_dir) -> tuple[JointSpline, di
 
 
 def summary(info: dict) -> str:
-    """One line on a path read from data (the ``info`` of a ``JointSpline`` as a dict)."""
-    how = {"exact": "closed by its last row", "blend": "closed by a blend"}[info["close"]]
-    if "closing_gap" not in info:
+    """One line on a path read from data (the ``info`` of a ``JointSpline``, or a results
+    record's ``trajectory`` entry; missing entries print as '?')."""
+    how = {"exact": "closed by its last row", "blend": "closed by a blend"}.get(
+        info.get("close"), "?"
+    )
+    if "closing_gap" not in info and "close" in info:
         how = "closed over the time to T"
     out = (
-        f"path: {Path(info['source']).name}, {info['waypoints']} waypoints over T = "
-        f"{_fmt(info['T'])} s, {how}"
+        f"path: {Path(str(info.get('source', '?'))).name}, {info.get('waypoints', '?')} "
+        f"waypoints over T = {info.get('T', '?')} s, {how}"
     )
-    if "ik_max_residual_m" in info:
-        out += (
-            f"; IK residual ≤ {info['ik_max_residual_m']:.2g} m, smallest singular value "
-            f"{_fmt(info['ik_min_singular_value'])}"
-        )
+    res, sig = info.get("ik_max_residual_m"), info.get("ik_min_singular_value")
+    if isinstance(res, float) and isinstance(sig, float):
+        out += f"; IK residual ≤ {res:.2g} m, smallest singular value {_fmt(sig)}"
     return out

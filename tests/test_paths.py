@@ -347,6 +347,8 @@ def test_shipped_example_runs_and_the_error_falls(tmp_path, name, capsys):
     )
     if name == "rtz_figure_eight_csv":
         assert rec["trajectory"]["ik_max_residual_m"] < 1e-9
+    assert main(["show", str(out)]) == 0
+    assert f"path: {name.replace('_csv', '')}.csv, " in capsys.readouterr().out
 
 
 @pytest.mark.slow
