@@ -36,6 +36,53 @@ FILES = {
     "ur5": ("ur5.urdf", {"actuators": "motors"}),
 }
 
+# Every case the shipped models do not exercise: a tilted hinge axis with its anchor off the
+# body origin, a tilted slide, joint references (qpos0 ≠ 0), rotated inertial frames, a body
+# welded between two links and one welded to the world (dropped), the site on a welded body, a
+# gear ≠ 1, a gain ≠ 1 and a control range (clamped by the C engine at |u| > 5), gravity off-axis.
+_ODD_XML = """<mujoco model="odd">
+  <compiler angle="radian" autolimits="false"/>
+  <option gravity="0.5 -1 -9.81"><flag contact="disable"/></option>
+  <default><joint limited="false"/></default>
+  <custom><numeric name="smrlc_coulomb" data="0.1 0.2 0.05"/></custom>
+  <worldbody>
+    <body name="base" pos="0.1 0.2 0.3" quat="0.9 0.1 0.3 0.2">
+      <inertial pos="0 0 0" mass="1" diaginertia="1 1 1"/>
+      <body name="side" pos="0 0.3 0">
+        <inertial pos="0 0 0" mass="1" diaginertia="1 1 1"/>
+      </body>
+      <body name="l1" pos="0.05 0 0.1" quat="0.8 0.2 -0.1 0.4">
+        <joint name="a" type="hinge" axis="0.3 0.5 0.8" pos="0.02 -0.03 0.04" ref="0.3"
+               damping="0.2" armature="0.05"/>
+        <inertial pos="0.1 0.02 -0.03" quat="0.7 0.3 0.2 0.1" mass="1.3"
+                  diaginertia="0.03 0.02 0.015"/>
+        <body name="w1" pos="0.2 0.05 0" quat="0.6 0 0.8 0">
+          <inertial pos="0.01 0 0.02" mass="0.4" diaginertia="0.004 0.003 0.002"/>
+          <body name="l2" pos="0.1 0 0.05">
+            <joint name="b" type="slide" axis="1 0.2 -0.3" ref="0.1" damping="1"/>
+            <inertial pos="0 0.05 0" quat="0.5 0.5 0.5 0.5" mass="0.8"
+                      diaginertia="0.01 0.008 0.006"/>
+            <body name="l3" pos="0 0.1 0.1" euler="0.3 0.2 0.1">
+              <joint name="c" type="hinge" axis="0 1 0" pos="0 0 0.05"/>
+              <inertial pos="0.05 0 0" mass="0.5" diaginertia="0.002 0.003 0.004"/>
+              <body name="tool" pos="0.1 0 0" quat="0.9 0 0 0.3">
+                <inertial pos="0 0 0.01" mass="0.1" diaginertia="1e-4 1e-4 1e-4"/>
+                <site name="end_effector" pos="0.02 0.01 0"/>
+              </body>
+            </body>
+          </body>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor joint="a" gear="2"/>
+    <general joint="b" gear="1" gainprm="1.5"/>
+    <motor joint="c" gear="0.5" ctrllimited="true" ctrlrange="-5 5"/>
+  </actuator>
+</mujoco>"""
+FILES["odd"] = (_ODD_XML, {})
+
 TOL_F64 = 1e-12  # float64, per quantity: |Δ| ≤ TOL_F64 · max |reference| (SI units)
 F32_TOL = 1e-4  # float32 against float64, per quantity, same form (measured: 2e-6 on arm6)
 CLOSED_LOOP_RTOL_F64 = 1e-9  # per-period metrics, chain against MJX plant, float64
@@ -45,7 +92,7 @@ N_STATES = 8
 
 def _plant(name):
     file, kw = FILES[name]
-    return chain.make_chain_plant(MODELS / file, **kw)
+    return chain.make_chain_plant(file if file.startswith("<") else MODELS / file, **kw)
 
 
 def _states(plant, n=N_STATES, seed=0):
@@ -140,7 +187,7 @@ def _c_engine(plant, states):
 
 
 @pytest.mark.parametrize(
-    "name", ["rtz", "planar2", "arm6", pytest.param("ur5", marks=pytest.mark.slow)]
+    "name", ["rtz", "planar2", "arm6", "odd", pytest.param("ur5", marks=pytest.mark.slow)]
 )
 def test_matches_c_engine_float64(name):
     """M(q), C q̇ + G, G, q̈ and the end-effector site against mj_forward at random states."""
@@ -238,6 +285,36 @@ def test_float32_close_to_float64(name):
         _close(got[k], want[k], F32_TOL, k)
 
 
+@pytest.mark.slow  # a gradient of the 6-joint step: ~20 s to compile on 2 cores
+def test_grad_of_one_step_matches_finite_differences_float64():
+    """d/d(u scale) and d/d(link-2 mass) of a weighted sum of (q, q̇) after one 1 ms step (2
+    substeps) of the PUMA's chain plant at random states, against central differences."""
+    from smrlc_jax.plants.integrate import step
+
+    plant = _plant("arm6")
+    q, qd, u = _states(plant, n=4, seed=6)
+    with jax.enable_x64(True):
+        p = plant.default_params()
+        q, qd, u = jnp.asarray(q), jnp.asarray(qd), jnp.asarray(u)
+        w = jnp.arange(1.0, 13.0)
+
+        def loss(x):
+            pp = p._replace(body_mass=p.body_mass.at[1].set(x[1]))
+            one = lambda a, b, c: w @ jnp.concatenate(step(plant, pp, a, b, x[0] * c, 1e-3, 2))
+            return jnp.sum(jax.vmap(one)(q, qd, u))
+
+        x0 = jnp.array([1.0, 17.4])
+        f = jax.jit(jax.value_and_grad(loss), compiler_options=plant_compiler_options(plant))
+        grad = np.asarray(f(x0)[1])
+        fd = []
+        for i in range(2):
+            h = 1e-5 * x0[i]
+            e = jnp.zeros(2).at[i].set(h)
+            fd.append(float((f(x0 + e)[0] - f(x0 - e)[0]) / (2 * h)))
+    assert np.all(np.abs(grad) > 0)
+    np.testing.assert_allclose(grad, fd, rtol=1e-7)
+
+
 # --- closed loop and the fused kernel ---------------------------------------------------------
 
 
@@ -292,7 +369,7 @@ def _cross_lowering_available():
     return available()
 
 
-@pytest.mark.slow  # lowering the 6-joint kernel: ~1 min on 2 cores
+@pytest.mark.slow  # lowering the 6-joint kernel: ~15 s on 2 cores
 @pytest.mark.skipif(not _cross_lowering_available(), reason="needs a GPU or jaxlib ≤ 0.10.2")
 def test_fused_kernel_of_the_puma_lowers_to_triton():
     """The kernel of arm6_joint_chain.toml lowers to Triton IR (cross-lowering for CUDA without
