@@ -504,7 +504,8 @@ def cartesian_to_joints(plant, t, p, lines, *, q0, ik_tol, sigma_min, label):
         if out[i]:
             raise ConfigError(
                 f"{label}: {where} is outside the workspace of plant {plant.name!r}: the inverse "
-                f"kinematics leaves a residual of {_fmt(res[i])} m (ik_tol = {_fmt(ik_tol)} m)"
+                f"kinematics leaves a residual of {_fmt(res[i])} m (ik_tol = {_fmt(ik_tol)} m; "
+                "if the point is within reach, give rows closer together or a better q0)"
             )
         raise ConfigError(
             f"{label}: {where} is near a singularity of plant {plant.name!r}: the Jacobian's "
