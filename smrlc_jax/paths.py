@@ -450,21 +450,31 @@ def check_limits(path: JointSpline, plant, v_max, a_max, t0: float = 0.0) -> Non
 
 
 @functools.partial(jax.jit, static_argnames=("fk", "iterations", "first_iterations"))
-def dls_ik(fk, points, q_first, damping, iterations=IK_ITERATIONS,
+def dls_ik(fk, points, q_first, q_rest, damping, iterations=IK_ITERATIONS,
            first_iterations=IK_FIRST_ITERATIONS):  # fmt: skip
     """Joints along a Cartesian path by damped least squares, warm-started row to row.
 
     fk: q (n,) ↦ position (m,), m; points: (R, m) m; q_first: (n,) the start of the first row's
-    iterations; damping: λ (m). Each iteration is q ← q + Jᵀ (J Jᵀ + λ² I)⁻¹ (p − FK(q)), J =
-    ∂FK/∂q by ``jax.jacfwd``, in a ``lax.scan`` of fixed length. Returns (q (R, n), residual
-    |p − FK(q)| (R,) m, smallest singular value of J (R,))."""
+    iterations; q_rest: (n,) the rest posture of a redundant robot (n > m); damping: λ (m). Each
+    iteration is q ← q + Jᵀ (J Jᵀ + λ² I)⁻¹ (p − FK(q)), J = ∂FK/∂q by ``jax.jacfwd``, in a
+    ``lax.scan`` of fixed length. With more joints than coordinates it adds the null-space step
+    N (q_rest − q), N = I − J⁺J the exact projector (from the SVD of J): the iterations then
+    converge to the solution nearest q_rest (locally), a function of the point alone, so that a
+    closed path gives closed joints (plain warm-started least squares drifts along the null
+    space around a loop). Returns (q (R, n), residual |p − FK(q)| (R,) m, smallest singular
+    value of J (R,))."""
     jac = jax.jacfwd(fk)
+    n, m = q_first.shape[0], points.shape[1]
 
     def solve(q, p, n_it):
         def it(q, _):
             J = jac(q)
-            A = J @ J.T + damping**2 * jnp.eye(J.shape[0], dtype=J.dtype)
-            return q + J.T @ jnp.linalg.solve(A, p - fk(q)), None
+            A = J @ J.T + damping**2 * jnp.eye(m, dtype=J.dtype)
+            step = J.T @ jnp.linalg.solve(A, p - fk(q))
+            if n > m:  # the null space: the last n − m right singular vectors
+                V0 = jnp.linalg.svd(J, full_matrices=True)[2][m:]
+                step = step + V0.T @ (V0 @ (q_rest - q))
+            return q + step, None
 
         return jax.lax.scan(it, q, None, length=n_it)[0]
 
@@ -489,9 +499,10 @@ def cartesian_to_joints(plant, t, p, lines, *, q0, ik_tol, sigma_min, label):
             q_prev = plant.inverse_kinematics(jnp.asarray(p[0], jnp.float64))
         else:
             q_prev = jnp.asarray(q0, jnp.float64)
+        q_rest = q_prev
         for k in range(0, pad.shape[0], IK_CHUNK):  # one program for any number of rows
             chunk = jnp.asarray(pad[k : k + IK_CHUNK], jnp.float64)
-            parts.append(dls_ik(plant.forward_kinematics, chunk, q_prev, IK_DAMPING))
+            parts.append(dls_ik(plant.forward_kinematics, chunk, q_prev, q_rest, IK_DAMPING))
             q_prev = parts[-1][0][-1]
         q, res, sig = (np.concatenate([np.asarray(x[i]) for x in parts])[:R] for i in range(3))
     out = (~np.isfinite(res)) | (res > ik_tol)

@@ -352,26 +352,34 @@ def test_shipped_example_runs_and_the_error_falls(tmp_path, name, capsys):
 
 
 @pytest.mark.slow
-def test_cartesian_rows_on_a_six_joint_arm_from_q0(tmp_path):
-    """A MuJoCo arm without analytic IK (plant = "chain", arm6.xml): a 5 cm circle around the
-    end effector at q0, solved from the q0 key (redundant: 6 joints, 3 coordinates)."""
+@pytest.mark.parametrize("name", ["arm6_joint_chain", "ur5_joint_mjx"])
+def test_cartesian_rows_on_a_six_joint_arm_from_q0(tmp_path, name):
+    """MuJoCo arms without analytic IK (as plant = "chain"): an 8 cm circle around the end
+    effector at q0, solved from the q0 key. Six joints for three coordinates: the joints are the
+    solutions nearest q0 (no null-space component of q − q0), so the loop closes (the UR5's
+    wrist drifted 6.5 mrad around it without the null-space step)."""
     pytest.importorskip("mujoco")
-    name = ROOT / "data" / "experiments" / "arm6_joint_chain.toml"
-    raw = tomllib.loads(name.read_text())
-    raw["experiment"]["model"] = str((name.parent / raw["experiment"]["model"]).resolve())
+    file = ROOT / "data" / "experiments" / f"{name}.toml"
+    raw = tomllib.loads(file.read_text())
+    raw["experiment"]["plant"] = "chain"
+    raw["experiment"]["model"] = str((file.parent / raw["experiment"]["model"]).resolve())
     q0 = raw["trajectory"]["q0"]
-    plant = config.from_dict(raw, base_dir=name.parent).experiment.plant
+    plant = config.from_dict(raw, base_dir=file.parent).experiment.plant
     with jax.enable_x64(True):
         x0 = np.asarray(plant.forward_kinematics(jnp.asarray(q0, jnp.float64)))
     t = np.linspace(0.0, 10.0, 201)
     s = 2 * np.pi * t / 10.0
-    p = x0[None, :] + 0.05 * np.stack([np.sin(s), 1 - np.cos(s), 0 * s], axis=1)
+    p = x0[None, :] + 0.08 * np.stack([np.sin(s), 1 - np.cos(s), 0 * s], axis=1)
     p[-1] = p[0]
     _csv(tmp_path / "c.csv", ["t", "x", "y", "z"], t, p)
     raw["trajectory"] = {"kind": "cartesian_csv", "file": str(tmp_path / "c.csv"), "q0": q0}
-    path = config.from_dict(raw, base_dir=name.parent).experiment.path
+    path = config.from_dict(raw, base_dir=file.parent).experiment.path
     info = dict(path.info)
     assert info["ik_max_residual_m"] < 1e-12 and info["ik_min_singular_value"] > 0.1
+    q = np.asarray(path.points)
     with jax.enable_x64(True):
-        x = np.asarray(jax.vmap(plant.forward_kinematics)(jnp.asarray(path.points)))
+        x = np.asarray(jax.vmap(plant.forward_kinematics)(jnp.asarray(q)))
+        J = np.asarray(jax.vmap(jax.jacfwd(plant.forward_kinematics))(jnp.asarray(q)))
     np.testing.assert_allclose(x, p, atol=1e-12)
+    V0 = np.linalg.svd(J, full_matrices=True)[2][:, 3:]  # (rows, 3, 6): the null spaces
+    assert np.max(np.abs(np.einsum("rkn,rn->rk", V0, q - np.asarray(q0)))) < 1e-9
