@@ -86,12 +86,14 @@ def run_one(name: str, seed: int, work: Path, **sizes) -> dict:
         "wall_s": time.perf_counter() - t0,
         "methods": {},
     }
+    tags = {"gradient": "after", "random": "random_search", "cmaes": "cmaes", "bo": "bo"}
     for m in METHODS:
-        r = bl[m]
+        r, ev = bl[m], s["evaluations"][key][tags[m]]
         row["methods"][m] = {
             "compute_forward_passes": r["compute_forward_passes"],
             "training_loss": r["training_loss"],
             "heldout_loss": r[f"{key}_loss"],
+            "heldout_diverged": f"{ev['diverged']}/{ev['samples']}",
             "wall_s": r.get("wall_s", s["wall_s"]["tune"] if m == "gradient" else None),
         }
     return row
@@ -163,6 +165,7 @@ def main(argv=None) -> int:
 
     import jax
 
+    from smrlc_jax import baselines
     from smrlc_jax.results import provenance, write_json
 
     out = Path(a.out)
@@ -177,7 +180,7 @@ def main(argv=None) -> int:
             "device": str(jax.devices()[0]),
             "runs": rows,
             "ranking": ranking(rows),
-            "provenance": provenance(),
+            "provenance": provenance() | baselines.versions(("cmaes", "bo")),
         }
         write_json(out, result)
         return result

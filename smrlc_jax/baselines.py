@@ -82,6 +82,13 @@ def require(methods, where: str = "[tune.baseline].methods") -> None:
         raise ConfigError(f"{where}: {what}, which is not installed; {EXTRA}")
 
 
+def versions(methods) -> dict:
+    """The version of each package the methods use (for results files), e.g. {"cma": "4.6.0"}."""
+    from importlib.metadata import version
+
+    return {PACKAGES[m]: version(PACKAGES[m]) for m in methods if m in PACKAGES}
+
+
 def method_seed(seed: int, method: str) -> int:
     """The integer seed of ``method``'s generator, in [1, 2³¹ − 1): drawn from
     ``jax.random.fold_in(jax.random.key(seed), index of method)``."""

@@ -789,6 +789,7 @@ def _baselines_record(setup: Setup, res, evs: dict, searches: dict, multiple, bu
         "budget_forward_passes": budget,
         "gradient_cost_multiple": multiple,
         "report_batch": key,
+        "versions": baselines.versions(searches),
         "gradient": {
             "compute_forward_passes": res.steps * multiple + n_sel,
             "steps": res.steps,

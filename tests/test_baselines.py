@@ -147,6 +147,7 @@ def test_comparison_figure_record_and_table_from_given_histories(tmp_path):
     rec = cli_tune._baselines_record(setup, res, evs, searches, 4.0, 12)
     assert rec["gradient"]["compute_forward_passes"] == 3 * 4.0 + 1  # + its selection pass
     assert rec["budget_forward_passes"] == 12
+    assert set(rec["versions"]) == {"cma", "optuna"}
     assert [rec[m]["heldout_loss"] for m in ("random", "cmaes", "bo")] == pytest.approx(
         [2.1, 1.9, 1.3]
     )
