@@ -19,6 +19,8 @@
 #          FGRAD_BATCH default 16384, FGRAD_XLA_BATCH default 4096, FGRAD_TIMEOUT)
 #   tune16k  end to end: `smrlc tune` of tuning/configs/rtz_circle_robust.toml with 16 384 training
 #          and 16 384 held-out robots, 40 steps and the random search (TUNE_TIMEOUT), timed
+#          (writes tuned.toml: the GPU image lacks tomli_w; carry its wheel, e.g.
+#          `pip download tomli_w --no-deps -d results/whl_tomli`, and set WHEELS=results/whl_tomli)
 #   tests  tests/test_sim.py and tests/test_fused.py on the GPU (TESTS=... to choose)
 # Example: STEPS="fused mjx" WHEELS=results/whl312 bash benchmarks/gpu_run.sh
 set -u
