@@ -327,11 +327,14 @@ def test_cli_bad_csv_exits_2_and_writes_nothing(tmp_path, capsys):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["rtz_taught_csv", "rtz_figure_eight_csv"])
+@pytest.mark.parametrize("name", ["rtz_taught_csv", "rtz_figure_eight_csv", "ur5_circle_csv"])
 def test_shipped_example_runs_and_the_error_falls(tmp_path, name, capsys):
     """``smrlc simulate`` on the shipped configs (3 periods): the end-effector error falls period
     to period, and the record carries what reading the data found."""
     from smrlc_jax.cli import main
+
+    if name.startswith("ur5"):
+        pytest.importorskip("mujoco")  # the chain plant reads the URDF through MuJoCo
 
     out = tmp_path / "o.json"
     cfg = ROOT / "data" / "experiments" / f"{name}.toml"
@@ -345,7 +348,7 @@ def test_shipped_example_runs_and_the_error_falls(tmp_path, name, capsys):
         "joint_csv",
         "cartesian_csv",
     )
-    if name == "rtz_figure_eight_csv":
+    if rec["config"]["trajectory"]["kind"] == "cartesian_csv":
         assert rec["trajectory"]["ik_max_residual_m"] < 1e-9
     assert main(["show", str(out)]) == 0
     assert f"path: {name.replace('_csv', '')}.csv, " in capsys.readouterr().out
