@@ -2,8 +2,8 @@
 a missing package names the extra to install, every method stays within its budget of forward
 passes (counted at the loss call, not from its own history), starts from θ0, and the same seed
 gives the same candidates; the comparison figure and table are written. The budget and seed
-tests run on the bound loss (one forward pass: the theorem's bound, no simulation); the end to
-end `smrlc tune` with all three methods is slow."""
+tests replace the training loss by a cheap function of the gains (no simulation); the end to
+end `smrlc tune` with all three methods, on the real loss, is slow."""
 
 from __future__ import annotations
 
@@ -17,30 +17,51 @@ import pytest
 from smrlc_jax import baselines, tune
 from smrlc_jax.cli import main
 from smrlc_jax.validate import ConfigError
-from tests.test_tune import _small_problem, _tiny_tuning
+from tests.conftest import small_config
+from tests.test_tune import _tiny_tuning
 
 pytest.importorskip("cma", reason="CMA-ES baseline needs cma: pip install 'smrlc-jax[baselines]'")
 pytest.importorskip("optuna", reason="BO baseline needs optuna: pip install 'smrlc-jax[baselines]'")
 
-BUDGET = 14  # θ0, one generation of CMA-ES (11 for 14 entries of θ) and a cut one of 2
+BUDGET = 14  # θ0, one generation of CMA-ES (12 for 15 entries of θ) and a cut one of 1
 
 
 @pytest.fixture(scope="module")
-def bound_problem():
-    return _small_problem(tune.Loss("bound"), free=["Lambda", "Gamma", "K", "Q"])
+def problem():
+    """What the searches read of a tune.Problem (θ0, the parametrisation, the experiment they
+    pass to the loss), over the conftest's gains: Λ, Γ, K, Q, K_L free (15 entries of θ)."""
+    from types import SimpleNamespace
+
+    gains = small_config().gains
+    param = tune.make_parametrization(
+        gains, ["Lambda", "Gamma", "K", "Q", "K_L"], boxes={"K": [5.0, 5000.0]}
+    )
+    return SimpleNamespace(
+        gains=gains,
+        param=param,
+        theta0=lambda: param.to_theta(gains, "float32"),
+        train_exp=SimpleNamespace(periods=2),
+        eval_exp=lambda periods=None: ("exp", periods),
+    )
 
 
 @pytest.fixture
 def counted(monkeypatch):
-    """The number of training-loss forward passes, counted where they are made."""
+    """The training loss replaced by a cheap one of the gains (no simulation), counting the
+    calls where they are made: Σ (log g − log 2·g0)², +inf where any K > 4·K0 (a diverged
+    candidate, never the best)."""
     calls = []
-    real = tune._training_loss_call
+    g0 = small_config().gains
 
-    def call(*a):
+    def loss(problem, exp, gains):
+        assert exp == ("exp", 2)  # the training horizon, as the random search uses
         calls.append(1)
-        return real(*a)
+        if np.any(np.asarray(gains.K) > 4 * np.asarray(g0.K)):
+            return math.inf
+        return float(sum(np.sum((np.log(np.asarray(getattr(gains, k)) / (2 * np.asarray(
+            getattr(g0, k))))) ** 2) for k in ("Lambda", "Gamma", "K", "Q", "K_L")))  # fmt: skip
 
-    monkeypatch.setattr(tune, "_training_loss_call", call)
+    monkeypatch.setattr(tune, "_training_loss_call", loss)
     return calls
 
 
@@ -88,25 +109,26 @@ def test_missing_package_names_the_extra(tmp_path, capsys, monkeypatch):
 
 
 @pytest.mark.parametrize("method", ["random", "cmaes", "bo"])
-def test_each_method_keeps_to_its_budget_and_its_seed(bound_problem, counted, method):
-    run = lambda seed: baselines.search(
-        method, bound_problem, evaluations=BUDGET, radius=0.5, seed=seed
+def test_each_method_keeps_to_its_budget_and_its_seed(problem, counted, method):
+    run = lambda seed, n=BUDGET: baselines.search(
+        method, problem, evaluations=n, radius=0.5, seed=seed
     )
     a = run(3)
     assert len(counted) == len(a.history) <= BUDGET
     if method != "cmaes":  # CMA-ES may stop early on its own criteria, never late
         assert len(a.history) == BUDGET
-    theta0 = tune._training_loss(bound_problem, bound_problem.eval_exp(), bound_problem.gains)
-    assert a.history[0]["loss"] == pytest.approx(theta0, rel=1e-6)  # θ0 is evaluation 0
-    losses = [h["loss"] for h in a.history if h["loss"] is not None]
-    assert a.loss == min(losses) <= losses[0]
+    assert a.history[0]["loss"] == pytest.approx(5 * 3 * math.log(2) ** 2)  # θ0 first
+    losses = [math.inf if h["loss"] is None else h["loss"] for h in a.history]
+    assert a.loss == min(losses) <= losses[0] and math.isfinite(a.loss)
     assert [h["best"] for h in a.history] == list(np.minimum.accumulate(losses))
     b = run(3)
     assert [h["loss"] for h in b.history] == [h["loss"] for h in a.history]
     for k in tune.GAIN_NAMES:
         np.testing.assert_array_equal(getattr(a.gains, k), getattr(b.gains, k), err_msg=k)
-    c = baselines.search(method, bound_problem, evaluations=3, radius=0.5, seed=4)
+    c = run(4, 3)
+    assert len(c.history) == 3
     assert [h["loss"] for h in c.history][1:] != [h["loss"] for h in a.history][1:3]
+    assert np.all(np.asarray(a.gains.K) <= 4 * np.asarray(small_config().gains.K))
 
 
 def test_seeds_are_drawn_from_the_run_seed():
