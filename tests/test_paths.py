@@ -214,6 +214,38 @@ def test_dls_from_q0_without_the_analytic_ik():
     assert res < 1e-12
 
 
+def _planar3(q):
+    """A planar arm of three 0.3 m links: (x, y) of its tip (3 joints for 2 coordinates)."""
+    a = jnp.cumsum(q)
+    return 0.3 * jnp.stack([jnp.sum(jnp.cos(a)), jnp.sum(jnp.sin(a))])
+
+
+class _Planar3:
+    name, n_dof, joint_names, joint_units = "planar3", 3, ("q1", "q2", "q3"), ("rad",) * 3
+    forward_kinematics, inverse_kinematics = staticmethod(_planar3), None
+
+
+def test_redundant_ik_takes_the_solution_nearest_q0_and_closes():
+    """More joints than coordinates: each row's joints have no null-space component of q − q0,
+    so the first point solved again after one loop gives the first row's joints (plain
+    warm-started DLS ends this loop 9.8 mrad away)."""
+    q0 = np.array([0.3, 1.2, 1.2])  # the loop stays within 0.52-0.72 m of the base (reach 0.9)
+    with jax.enable_x64(True):
+        x0 = np.asarray(_planar3(jnp.asarray(q0)))
+    s = np.linspace(0.0, 2 * np.pi, 65)
+    p = x0[None, :] + 0.1 * np.stack([np.sin(s), 1 - np.cos(s)], axis=1)
+    p[-1] = p[0]
+    q, res, _ = paths.cartesian_to_joints(
+        _Planar3, s, p, list(range(65)), q0=q0, ik_tol=1e-9, sigma_min=0.01, label="c"
+    )
+    assert res < 1e-12
+    np.testing.assert_allclose(q[-1], q[0], atol=1e-10)  # the loop closes in joint space
+    with jax.enable_x64(True):
+        J = np.asarray(jax.vmap(jax.jacfwd(_planar3))(jnp.asarray(q)))
+    V0 = np.linalg.svd(J, full_matrices=True)[2][:, 2:]  # (rows, 1, 3): the null directions
+    assert np.max(np.abs(np.einsum("rkn,rn->rk", V0, q - q0))) < 1e-9
+
+
 # --- bad input --------------------------------------------------------------------------------
 
 GOOD_JOINT = (
