@@ -14,8 +14,8 @@ import functools
 from typing import NamedTuple
 
 import jax
-import numpy as np
 
+from smrlc_jax.batching import batch_size, in_axes
 from smrlc_jax.disturbance import Disturbance
 
 BACKENDS = ("auto", "xla", "fused")
@@ -76,57 +76,6 @@ def choose(exp, disturbance: Disturbance | None = None, batch: int | None = None
     return Choice("fused", backend, "GPU, supported experiment, large batch")
 
 
-def _rank_axes(tree, base):
-    """in_axes for ``jax.vmap``: 0 where a leaf has one more axis than its unbatched form."""
-    return jax.tree_util.tree_map(lambda x, r: 0 if np.ndim(x) == r + 1 else None, tree, base)
-
-
-_DIST_RANKS = {
-    "q0_offset": 1,
-    "periodic_cos": 2,
-    "periodic_sin": 2,
-    "torque_noise_std": 1,
-    "step_times": 1,
-    "step_torques": 2,
-    "meas_noise_std": 1,
-    "quantization": 1,
-}
-"""Rank of each ``Disturbance`` field for one run (a batched field has one more axis)."""
-
-
-def _dist_axes(dist: Disturbance | None):
-    if dist is None:
-        return None
-    return Disturbance(
-        **{
-            f: None if v is None else (0 if np.ndim(v) == _DIST_RANKS[f] + 1 else None)
-            for f, v in dist._asdict().items()
-        }
-    )
-
-
-def _key_batched(key) -> bool:
-    typed = jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
-    return np.ndim(key) == (1 if typed else 2)
-
-
-def batch_size(exp, gains, plant_params, nominal_params=None, disturbance=None, key=None) -> int:
-    """B of a batch: the leading axis of every leaf that has one more axis than for one run."""
-    base = [np.ndim(x) for x in jax.tree_util.tree_leaves(exp.plant.default_params())]
-    pairs = [(x, 1) for x in jax.tree_util.tree_leaves(gains)]
-    for tree in (plant_params, nominal_params):
-        if tree is not None:
-            pairs += list(zip(jax.tree_util.tree_leaves(tree), base, strict=True))
-    if disturbance is not None:
-        pairs += [(v, _DIST_RANKS[f]) for f, v in disturbance._asdict().items() if v is not None]
-    sizes = {int(np.shape(x)[0]) for x, r in pairs if np.ndim(x) == r + 1}
-    if key is not None and _key_batched(key):
-        sizes.add(int(np.shape(key)[0]))
-    if len(sizes) > 1:
-        raise ValueError(f"batched inputs disagree on the batch size: {sorted(sizes)}")
-    return sizes.pop() if sizes else 1
-
-
 @functools.partial(jax.jit, static_argnames=("exp", "axes", "B"))
 def _vmapped(exp, axes, B, gains, plant_params, nominal_params, disturbance, key, init_coeffs):
     from smrlc_jax.sim import simulate
@@ -159,14 +108,6 @@ def simulate_batch(
             exp, gains, plant_params, nominal_params, disturbance, key, init_coeffs
         )
         return res, choice
-    base = jax.tree_util.tree_map(np.ndim, exp.plant.default_params())
-    axes = (
-        jax.tree_util.tree_map(lambda x: 0 if np.ndim(x) == 2 else None, gains),
-        _rank_axes(plant_params, base),
-        None if nominal_params is None else _rank_axes(nominal_params, base),
-        _dist_axes(disturbance),
-        0 if key is not None and _key_batched(key) else None,
-        0 if init_coeffs is not None and np.ndim(init_coeffs) == 3 else None,
-    )
+    axes = in_axes(exp, gains, plant_params, nominal_params, disturbance, key, init_coeffs)
     res = _vmapped(exp, axes, B, gains, plant_params, nominal_params, disturbance, key, init_coeffs)
     return res, choice

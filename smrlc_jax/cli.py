@@ -13,6 +13,7 @@ import traceback
 from pathlib import Path
 
 from smrlc_jax import choices
+from smrlc_jax.limits import cpu_cores
 from smrlc_jax.results import OutputExistsError
 from smrlc_jax.validate import ConfigError
 
@@ -368,13 +369,6 @@ PLUGINS: dict[str, tuple[str, str]] = {
     ),
 }
 """Subcommands defined in other modules: name -> (module with add_arguments(p) and run(args), help)."""
-
-
-def cpu_cores() -> int:
-    """The CPU cores this process may run on (its affinity where the OS tells it), at least 1."""
-    if hasattr(os, "sched_getaffinity"):
-        return max(1, len(os.sched_getaffinity(0)))
-    return os.cpu_count() or 1
 
 
 MAX_DEVICES_PER_CORE = 8

@@ -71,7 +71,8 @@ from smrlc_jax import theorem
 from smrlc_jax import trajectory as traj
 from smrlc_jax.disturbance import Disturbance
 from smrlc_jax.gains import Gains
-from smrlc_jax.plants.base import Plant, matvec
+from smrlc_jax.joints import matvec
+from smrlc_jax.plants.base import Plant
 from smrlc_jax.validate import ConfigError
 
 DEFAULT_BOX = (5e-3, 5e-2, 5e-3)

@@ -36,7 +36,7 @@ from jax.experimental import pallas as pl
 from smrlc_jax import joints as J
 from smrlc_jax import noise
 from smrlc_jax import trajectory as traj
-from smrlc_jax.backend import _DIST_RANKS, batch_size
+from smrlc_jax.batching import DIST_RANKS, batch_size
 from smrlc_jax.control.learning import tables as learning_tables
 from smrlc_jax.control.learning import update_coefficients
 from smrlc_jax.disturbance import NO_DISTURBANCE, Disturbance
@@ -177,7 +177,7 @@ def _ranks(exp: Experiment, gains, params, nominal, dist):
                 f"{name} has {len(jax.tree_util.tree_leaves(tree))} leaves; plant "
                 f"{exp.plant.name!r} takes {len(base)} (its default_params())"
             )
-    d = [_DIST_RANKS[f] for f, v in dist._asdict().items() if v is not None]
+    d = [DIST_RANKS[f] for f, v in dist._asdict().items() if v is not None]
     return [1] * n_g, base, (base if nominal is not None else []), d
 
 

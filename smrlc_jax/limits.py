@@ -95,6 +95,13 @@ def _is_mjx(plant) -> bool:
     return "mjx" in (getattr(fn, "__module__", "") or "")
 
 
+def cpu_cores() -> int:
+    """The CPU cores this process may run on (its affinity where the OS tells it), at least 1."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return os.cpu_count() or 1
+
+
 def _cpu_share() -> float:
     """The share of a core this process can expect: 1 on an idle machine, cores / load when
     the 1-minute load average exceeds the cores (the CPU rates are for an idle machine)."""
@@ -102,8 +109,6 @@ def _cpu_share() -> float:
         load = os.getloadavg()[0]
     except (OSError, AttributeError):
         return 1.0
-    from smrlc_jax.cli import cpu_cores
-
     cores = cpu_cores()
     return min(1.0, cores / load) if load > 0 else 1.0
 

@@ -32,7 +32,7 @@ import numpy as np
 
 from smrlc_jax import trajectory as traj
 from smrlc_jax.disturbance import NO_DISTURBANCE
-from smrlc_jax.plants.base import matvec
+from smrlc_jax.joints import matvec
 from smrlc_jax.step import Acc, Carry, Inputs, loop_for, step
 
 

@@ -32,8 +32,9 @@ from smrlc_jax.control.learning import (
 from smrlc_jax.control.sliding import REACHING
 from smrlc_jax.disturbance import NO_DISTURBANCE, Disturbance
 from smrlc_jax.gains import Gains
+from smrlc_jax.joints import unrolled_sum
 from smrlc_jax.noise import MEASUREMENT, TORQUE, key_words, normal_block
-from smrlc_jax.plants.base import Plant, unrolled_sum
+from smrlc_jax.plants.base import Plant
 from smrlc_jax.plants.integrate import INTEGRATORS
 from smrlc_jax.step import Acc as _Acc
 from smrlc_jax.step import Carry as _Carry

@@ -13,7 +13,8 @@ from smrlc_jax import trajectory as traj
 from smrlc_jax.config import ConfigError
 from smrlc_jax.disturbance import Amplitudes, Disturbance, sample_one, spec_from_dict
 from smrlc_jax.gains import make_gains
-from smrlc_jax.plants.base import Plant, matvec
+from smrlc_jax.joints import matvec
+from smrlc_jax.plants.base import Plant
 
 pytest.importorskip("scipy")
 

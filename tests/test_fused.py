@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from smrlc_jax.backend import _DIST_RANKS
+from smrlc_jax.batching import DIST_RANKS
 from smrlc_jax.disturbance import Disturbance, StribeckParams, with_stribeck
 from smrlc_jax.fused import check_supported, default_interpret, simulate_fused
 from smrlc_jax.plants import PLANTS
@@ -287,7 +287,7 @@ def _vmap_all(exp, gains, params, nominal, dist, keys):
     )
     d_axes = Disturbance(
         **{
-            f: (None if v is None else (0 if np.ndim(v) > _DIST_RANKS[f] else None))
+            f: (None if v is None else (0 if np.ndim(v) > DIST_RANKS[f] else None))
             for f, v in dist._asdict().items()
         }
     )

@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from smrlc_jax.joints import matvec, solve_spd, unrolled_sum, vec
 from smrlc_jax.plants import PLANAR2, PLANAR2_LAGRANGIAN, PLANTS, RTZ, RTZ_LAGRANGIAN, planar2, rtz
-from smrlc_jax.plants.base import matvec, solve_spd, unrolled_sum, vec
 from smrlc_jax.plants.integrate import step
 
 RTOL_F32 = 1e-5  # float32 closed form against autodiff: a few ulps of the larger terms

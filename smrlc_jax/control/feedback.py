@@ -7,7 +7,7 @@ feedforward ŵ_d of SMRLC comes from ``smrlc_jax.control.learning``.
 from __future__ import annotations
 
 from smrlc_jax.control.sliding import reaching_law
-from smrlc_jax.plants.base import matvec
+from smrlc_jax.joints import matvec
 
 CONTROLLERS = ("pd", "smc", "smrlc")
 SMC_SCALINGS = ("literal", "normalized")
