@@ -223,13 +223,27 @@ _HINGE = (
 )
 
 
+def _tetrahedron_stl(path: Path) -> None:
+    """A binary STL of a 0.1 m tetrahedron (a mesh MuJoCo reads)."""
+    v = np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.1]], np.float32)
+    faces = [(0, 2, 1), (0, 1, 3), (0, 3, 2), (1, 2, 3)]
+    body = b"".join(
+        np.zeros(3, np.float32).tobytes() + v[list(f)].tobytes() + b"\0\0" for f in faces
+    )
+    path.write_bytes(b"\0" * 80 + np.uint32(len(faces)).tobytes() + body)
+
+
 def test_urdf_meshes_mujoco_cannot_read_are_dropped_with_a_note(tmp_path):
+    (tmp_path / "meshes").mkdir()  # a ROS package: <package>/meshes beside the URDF's folder
+    _tetrahedron_stl(tmp_path / "meshes" / "tet.stl")
     collision = (
+        '<collision><geometry><mesh filename="package://r/meshes/tet.stl"/></geometry></collision>'
         '<collision><geometry><mesh filename="package://r/meshes/missing.stl"/></geometry></collision>'
         '<collision><geometry><mesh filename="package://r/meshes/arm.dae"/></geometry></collision>'
         '<visual><geometry><mesh filename="package://r/meshes/arm.dae"/></geometry></visual>'
     )
-    path = tmp_path / "r.urdf"
+    (tmp_path / "urdf").mkdir()
+    path = tmp_path / "urdf" / "r.urdf"
     path.write_text(_urdf(_HINGE, extra_link=collision))
     plant = pmjx.make_mjx_plant(path, actuators="motors")
     info = pmjx.describe(plant)
@@ -237,7 +251,8 @@ def test_urdf_meshes_mujoco_cannot_read_are_dropped_with_a_note(tmp_path):
     assert "dropped meshes MuJoCo cannot read (the dynamics use the links' <inertial>)" in notes
     assert "missing.stl (file missing; 1 geom)" in notes
     assert "arm.dae (format .dae not read by MuJoCo; 1 geom)" in notes
-    assert info.mj_model.ngeom == 0 and info.effort_limit == (5.0,)
+    assert "tet.stl" not in notes and info.mj_model.ngeom == 1  # the STL is kept
+    assert "contacts disabled" in notes and info.effort_limit == (5.0,)
 
 
 @pytest.mark.parametrize(
@@ -343,10 +358,10 @@ def test_cli_simulate_on_the_ur5(tmp_path, capsys):
     assert "note: ur5.urdf: the model has no actuators" in capsys.readouterr().err
     rec = json.loads(out.read_text())
     assert rec["config"]["controller"]["torque_limit"] == list(UR5_EFFORT)
-    e = np.asarray(rec["metrics"]["max_abs_error"])
+    e = np.asarray(rec["per_period"]["max_abs_error"])
     assert e.shape == (3, 6) and np.all(np.isfinite(e)) and not rec["diverged"]
     assert np.all(e < 0.01), e  # rad: it tracks
-    u = np.asarray(rec["metrics"]["max_abs_torque"])
+    u = np.asarray(rec["per_period"]["max_abs_torque"])
     assert np.all(u <= np.asarray(UR5_EFFORT) + 1e-6)
 
 
@@ -376,7 +391,7 @@ def test_cli_tune_on_the_ur5(tmp_path):
             "loss": "simulated",
             "steps": 2,
             "gains": {"free": ["K", "K_L"]},
-            "batch": {"train": 2, "heldout": 2},
+            "batch": {"train": 1, "heldout": 0},  # the experiment's one plant
             "surrogate": {"delta_start": 0.05, "delta_end": 0.01, "anneal": 0.3},
             "optimizer": {"learning_rate": 0.1, "patience": 0},
             "baseline": {"random_search": False},

@@ -425,17 +425,19 @@ def _adapt(spec, urdf: bool, motors: bool, end_effector: str) -> tuple[list[str]
 
 def _drop_unreadable_meshes(spec, notes: list[str]) -> None:
     """Delete meshes (and the geoms that use them) whose file is missing or in a format MuJoCo
-    does not read: a URDF's collision meshes are not needed for the dynamics."""
+    does not read: a URDF's collision meshes are not needed for the dynamics. A ROS
+    ``package://<package>/<path>`` (which MuJoCo does not resolve) is looked for as <path> beside
+    the URDF and one folder up (the usual <package>/urdf, <package>/meshes layout)."""
     base = Path(spec.modelfiledir or ".") / (spec.meshdir or "")
     dropped = []
     for mesh in list(spec.meshes):
-        f = base / mesh.file
-        why = None
+        f, why = _mesh_file(mesh.file, base, spec.strippath), None
         if f.suffix.lower() not in MESH_FORMATS:
             why = f"format {f.suffix or '(none)'} not read by MuJoCo"
         elif not f.is_file():
             why = "file missing"
         if why is None:
+            mesh.file = str(f.resolve())
             continue
         users = [g for g in spec.geoms if g.meshname == mesh.name]
         for g in users:
@@ -447,6 +449,16 @@ def _drop_unreadable_meshes(spec, notes: list[str]) -> None:
             "dropped meshes MuJoCo cannot read (the dynamics use the links' <inertial>): "
             + ", ".join(dropped)
         )
+
+
+def _mesh_file(name: str, base: Path, strippath: bool) -> Path:
+    """Where a mesh's file is (the first candidate that exists, else the plain one)."""
+    if name.startswith("package://"):
+        rest = Path(*Path(name[len("package://") :]).parts[1:])
+        candidates = [base / rest, base.parent / rest, base / rest.name]
+    else:
+        candidates = [base / (Path(name).name if strippath else name)]
+    return next((c for c in candidates if c.is_file()), candidates[0])
 
 
 def _add_tip_site(spec, end_effector: str, notes: list[str]) -> None:
