@@ -10,7 +10,7 @@ walks the periods backwards; for each period it
 2. walks the blocks backwards: replays the block forward from its checkpoint, keeping the state
    before every step (and the band before every learning instant), then walks its steps
    backwards, each through ``jax.vjp`` of the very step functions the forward ran
-   (``fused.Parts.advance``: ``smrlc_jax.step.step`` and the torque statistics; at a learning
+   (``fused_kernel.Parts.advance``: ``smrlc_jax.step.step`` and the torque statistics; at a learning
    instant the learning update on the band, ``Parts.pure_learner``).
 
 No second copy of the physics, the controllers or the learning law exists: the adjoint is JAX's
@@ -33,7 +33,7 @@ import numpy as np
 from jax.custom_derivatives import SymbolicZero
 
 from smrlc_jax import joints as J
-from smrlc_jax.fused import (
+from smrlc_jax.fused_kernel import (
     METRIC_FIELDS,
     KAcc,
     Packed,
@@ -94,7 +94,7 @@ def adjoint_tables(exp, tabs: _Tables) -> _Tables:
 
 
 def _acc_values(acc: KAcc) -> list:
-    """``fused.metric_values`` and u_last (what a step's replay needs besides the carry)."""
+    """``fused_kernel.metric_values`` and u_last (what a step's replay needs besides the carry)."""
     t = acc.torque
     return metric_values(acc) + ([*t.u_last] if t is not None else [])
 

@@ -278,8 +278,8 @@ def fused_gradient(exp, batch: int, torque_stats: bool, block_size: int = 128) -
     """(device bytes, bytes per rollout) of a value and gradient through the fused kernel: the
     reverse pass's checkpoints, replay buffers and stores (``fused_adjoint.memory_per_rollout``)
     and the forward's outputs with their cotangents, for the batch padded to the block size."""
-    from smrlc_jax.fused import coefficients_per_joint
     from smrlc_jax.fused_adjoint import memory_per_rollout
+    from smrlc_jax.fused_kernel import coefficients_per_joint
 
     n = exp.plant.n_dof
     M = coefficients_per_joint(exp)
