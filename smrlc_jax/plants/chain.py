@@ -57,7 +57,7 @@ import numpy as np
 
 from smrlc_jax import joints as J
 from smrlc_jax.plants import mjx as pmjx
-from smrlc_jax.plants.base import Plant, christoffel_coriolis, mat_like, solve_spd, viscous_coulomb
+from smrlc_jax.plants.base import Plant, christoffel_coriolis, solve_spd, viscous_coulomb
 from smrlc_jax.plants.mjx import MJCFError, MJXParams
 
 __all__ = ["MJCFError", "MJXParams", "describe", "make_chain_plant", "plant_from_config"]
@@ -629,11 +629,38 @@ def _world_position(chain: ChainModel, X, link, x):
 # --- the plant ---------------------------------------------------------------------------------
 
 
-def _vector(q, entries):
-    """Entries (one per joint) in the form of q (``joints.like``); Python numbers as zeros of q."""
+_PER_JOINT_FIELDS = ("armature", "b", "Fc", "gear")
+"""The ``MJXParams`` fields with one entry per joint (the body fields are indexed by body)."""
+
+
+def _per_joint(n, p, *xs):
+    """(p, xs) in the per-joint form: each (…, n) array of ``xs`` and of ``p``'s per-joint fields
+    as the ``Joints`` of its n slices (a ``Joints`` as it is).
+
+    The array form of every function goes through it: the plant's code then emits only scalar
+    arithmetic, which XLA fuses, where building the (n, n) M(q) and (n,) vectors with
+    ``base.vec`` and slicing them again in the Cholesky emitted hundreds of small operations (the
+    PUMA arm's plant alone, batch 1, float32: 3.4× the steps/s; benchmarks/RESULTS.md)."""
+    split = lambda x: J.split(x, n)
+    p = p._replace(**{f: split(getattr(p, f)) for f in _PER_JOINT_FIELDS})
+    return p, [split(x) for x in xs]
+
+
+def _vector(entries, as_array: bool, ref):
+    """Per-joint entries as a ``Joints`` (Python numbers kept) or an (n,) array; all of them
+    constants (G without gravity): zeros of ``ref``'s shape and type."""
     if all(_is_num(x) for x in entries):
-        entries = [jnp.zeros_like(q[0]) + x for x in entries]
-    return J.like(q, entries)
+        entries = [jnp.zeros_like(ref) + x for x in entries]
+    v = J.Joints(entries)
+    return J.stack(v) if as_array else v
+
+
+def _matrix(rows, as_array: bool):
+    """Rows of per-joint entries as a tuple of ``Joints`` rows (``base.mat_like``) or an (n, n)
+    array."""
+    if as_array:
+        return jnp.stack([J.stack(J.Joints(r)) for r in rows], axis=-2)
+    return tuple(J.Joints(r) for r in rows)
 
 
 def _clip(x, lo, hi):
@@ -667,37 +694,44 @@ def _plant(chain: ChainModel, name: str) -> Plant:
 
     def mass_matrix(p, q):
         """M(q) (n, n) (kg m², kg m or kg) by the CRBA, armature included."""
-        X, inertias = parts(p, q)
-        return mat_like(q, _crba(chain, p, X, inertias))
+        arr = not J.is_joints(q)
+        p, (q,) = _per_joint(n, p, q)
+        return _matrix(_crba(chain, p, *parts(p, q)), arr)
 
     def bias(p, q, qd):
         """C(q, q̇) q̇ + G(q) (n,) (N·m or N) by the RNEA with q̈ = 0."""
-        X, inertias = parts(p, q)
-        return _vector(q, _rnea(chain, p, X, inertias, qd))
+        arr = not J.is_joints(q)
+        p, (q, qd) = _per_joint(n, p, q, qd)
+        return _vector(_rnea(chain, p, *parts(p, q), qd), arr, q[0])
 
     def gravity(p, q):
         """G(q) (n,) (N·m or N) by the RNEA with q̇ = q̈ = 0."""
-        X, inertias = parts(p, q)
-        return _vector(q, _rnea(chain, p, X, inertias, None))
+        arr = not J.is_joints(q)
+        p, (q,) = _per_joint(n, p, q)
+        return _vector(_rnea(chain, p, *parts(p, q), None), arr, q[0])
 
     def friction(p, qd):
         return viscous_coulomb(p.b, p.Fc, p.v_s, qd)
 
     def joint_force(p, u):
-        """τ = gear ⊙ gain ⊙ u (n,) through the model's ranges (ctrl, actuator force, joint)."""
+        """τ = gear ⊙ gain ⊙ u (per joint) through the model's ranges (ctrl, actuator force,
+        joint)."""
         out = []
         for j in range(n):
             uc = _clip(u[j], *chain.ctrl_range[j])
             force = _clip(_mul(chain.gain[j], uc), *chain.force_range[j])
             out.append(_clip(p.gear[j] * force, *chain.qfrc_range[j]))
-        return J.like(u, out)
+        return J.Joints(out)
 
     def acceleration(p, q, qd, u):
         """q̈ (n,) = M⁻¹(τ(u) − C q̇ − G − f(q̇)); the kinematics once for M and the bias."""
+        arr = not J.is_joints(q)
+        p, (q, qd, u) = _per_joint(n, p, q, qd, u)
         X, inertias = parts(p, q)
-        M = mat_like(q, _crba(chain, p, X, inertias))
-        rhs = joint_force(p, u) - _vector(q, _rnea(chain, p, X, inertias, qd)) - friction(p, qd)
-        return solve_spd(M, rhs)
+        M = _matrix(_crba(chain, p, X, inertias), False)
+        c_g = _vector(_rnea(chain, p, X, inertias, qd), False, q[0])
+        qdd = solve_spd(M, joint_force(p, u) - c_g - friction(p, qd))
+        return J.stack(qdd) if arr else qdd
 
     fk, ik = None, None
     if info.kinematics is not None:
@@ -708,14 +742,17 @@ def _plant(chain: ChainModel, name: str) -> Plant:
 
         def fk(q):
             """End-effector site position (3,) in m (the chain's forward kinematics)."""
+            arr = not J.is_joints(q)
+            q = J.split(q, n)
             X = _joint_transforms(chain, q)
-            return _vector(q, _world_position(chain, X, link, list(x_site)))
+            return _vector(_world_position(chain, X, link, list(x_site)), arr, q[0])
 
     elif chain.site_world is not None:
+        x_world = list(chain.site_world)
 
         def fk(q):
             """The end-effector site (3,) m: on a body welded to the world, a constant."""
-            return _vector(q, list(chain.site_world))
+            return _vector(x_world, not J.is_joints(q), q[0])
 
     return Plant(
         name=name,
