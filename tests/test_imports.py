@@ -105,3 +105,38 @@ def test_the_graph_sees_imports_inside_functions():
 def test_no_import_cycle_in_the_package():
     found = cycles(import_graph())
     assert not found, f"import cycles (move the shared piece down a layer): {found}"
+
+
+ARCHITECTURE = PKG.parent / "docs" / "architecture.md"
+
+
+def layer_table() -> dict[str, int]:
+    """Module → layer, from the table of docs/architecture.md (rows `| k | name | `m` ... |`)."""
+    import re
+
+    out = {}
+    for line in ARCHITECTURE.read_text(encoding="utf-8").splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 3 and cells[0].isdigit():
+            for m in re.findall(r"`([^`]+)`", cells[2]):
+                full = m if m == "smrlc_jax" else f"smrlc_jax.{m}"
+                assert full not in out, f"{m} is in two layers of docs/architecture.md"
+                out[full] = int(cells[0])
+    return out
+
+
+def test_every_module_is_in_one_layer_of_the_architecture_page():
+    layers, modules = layer_table(), set(import_graph())
+    assert modules - set(layers) == set(), "modules missing from docs/architecture.md's table"
+    assert set(layers) - modules == set(), "docs/architecture.md names modules that do not exist"
+
+
+def test_no_module_imports_from_a_layer_above():
+    layers = layer_table()
+    up = [
+        f"{m} (layer {layers[m]}) imports {t} (layer {layers[t]})"
+        for m, targets in import_graph().items()
+        for t in targets
+        if layers.get(t, -1) > layers.get(m, -1)
+    ]
+    assert not up, "imports from a layer above (docs/architecture.md): " + "; ".join(up)
