@@ -94,7 +94,7 @@ def _simulated_u(cfg, dtype, init=None):
 
 
 @pytest.mark.skipif(CC is None, reason="no C compiler (cc) on this machine")
-@pytest.mark.parametrize("reaching", ["sign", "boundary"])
+@pytest.mark.parametrize("reaching", ["sign", pytest.param("boundary", marks=pytest.mark.slow)])
 def test_c_controller_reproduces_the_simulator_in_double_and_float(tmp_path, reaching):
     from smrlc_jax import config
 
@@ -165,10 +165,42 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
     assert main(["export", str(bad), "--format", "json", "--out", str(out)]) == 2
     assert "has no 'config'" in capsys.readouterr().err
     assert main(["export", str(tmp_path), "--format", "json", "--out", str(out)]) == 2
-    assert "is a folder" in capsys.readouterr().err
+    assert "is a folder without a summary.json" in capsys.readouterr().err
     good = _experiment_toml(tmp_path)
     out.mkdir()
     (out / "controller.json").write_text("mine")
     assert main(["export", str(good), "--format", "json", "--out", str(out)]) == 2
     assert "--force" in capsys.readouterr().err
     assert (out / "controller.json").read_text() == "mine"
+
+
+def test_a_reproduce_run_is_exported_by_its_name(tmp_path, capsys):
+    """A reproduce output folder (its summary.json's runs embed their configs): --run picks
+    one; without it, or with a wrong or non-SMRLC run, the error lists the SMRLC runs."""
+    from smrlc_jax import config
+
+    smrlc = config.load(_experiment_toml(tmp_path)).resolved
+    pd = config.load(_experiment_toml(tmp_path, experiment={"controller": "pd"})).resolved
+    run_dir = tmp_path / "reproduce"
+    run_dir.mkdir()
+    runs = [
+        {"trajectory": "circle", "run": "smrlc", "controller": "smrlc", "config": smrlc},
+        {"trajectory": "circle", "run": "pd", "controller": "pd", "config": pd},
+    ]
+    (run_dir / "summary.json").write_text(json.dumps({"command": "smrlc reproduce", "runs": runs}))
+    out = tmp_path / "o"
+    base = ["export", str(run_dir), "--format", "json", "--out", str(out), "--zero-coefficients"]
+    for extra, message in (
+        ([], "choose one with --run (SMRLC runs: circle/smrlc)"),
+        (["--run", "square/smrlc"], "is not a run of"),
+        (["--run", "circle/pd"], "is a pd run"),
+    ):
+        assert main([*base, *extra]) == 2
+        assert message in capsys.readouterr().err and not out.exists()
+    assert main([*base, "--run", "circle/smrlc"]) == 0
+    tab = json.loads((out / "controller.json").read_text())
+    assert tab["provenance"]["config"] == smrlc
+    toml = _experiment_toml(tmp_path)
+    assert main(["export", str(toml), "--run", "circle/smrlc", "--format", "json",
+                 "--out", str(tmp_path / "p")]) == 2  # fmt: skip
+    assert "is for a reproduce result" in capsys.readouterr().err
