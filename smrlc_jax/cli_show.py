@@ -136,7 +136,9 @@ def show_reproduce(summary: dict, path: Path, run: str | None) -> str:
         lines.append(format_claims(records))
     else:
         c = summary["claims"]
-        lines.append(f"{c['passed']} of {c['total']} claim rows pass ({claims_file.name} not found)")
+        lines.append(
+            f"{c['passed']} of {c['total']} claim rows pass ({claims_file.name} not found)"
+        )
     for name, r in runs.items():
         lines.append(f"  {name:<24} {r.get('description', '')}: {_last_ee(r)}")
     lines.append("(--run TRAJECTORY/RUN prints one run's per-period table)")
@@ -162,33 +164,10 @@ def show_sweep(summary: dict) -> str:
 
 
 def show_tune(summary: dict) -> str:
-    key = summary["report_batch"]
-    evs = summary["evaluations"][key]
-    fmt = lambda v: "none" if v is None else f"{v:.4g}"
-    lines = [
-        f"smrlc tune {summary.get('name', '')}: status {summary['status']} after "
-        f"{summary['steps']} steps, loss {summary.get('loss_kind', '?')}",
-        f"{key} loss (user's law): before {fmt(evs['before']['loss'])}, "
-        f"tuned {fmt(evs['after']['loss'])}",
-    ]
-    for tag, ev in evs.items():
-        last = ev["per_period_mean"]["rms_error"][-1]
-        text = ", ".join("none" if v is None else f"{1e3 * v:.4g}" for v in last)
-        lines.append(
-            f"  {tag:>13}: last-period RMS error per joint (mrad | mm, batch mean) [{text}], "
-            f"diverged {ev['diverged']}/{ev['samples']}"
-        )
-    from smrlc_jax import bound_inputs
+    from smrlc_jax.cli_tune import format_summary
 
-    after = summary.get("bound_after")
-    lines.append(
-        f"bound (sound): before {bound_inputs.format_bound(summary.get('bound_before'))}, "
-        f"after {bound_inputs.format_bound(after)}"
-    )
-    if after and "inputs" in after:
-        lines.append(f"  from {bound_inputs.describe_inputs(after)}")
-    lines.append(_provenance_line(summary.get("provenance")))
-    return "\n".join(lines)
+    head = f"smrlc tune {summary.get('name', '')}: loss {summary.get('loss_kind', '?')}"
+    return "\n".join([head, format_summary(summary), _provenance_line(summary.get("provenance"))])
 
 
 def render(path: str | Path, run: str | None = None) -> str:

@@ -1144,48 +1144,62 @@ def _run(args, where: dict) -> int:
     write_json(out / "summary.json", summary)
     _drop_checkpoint(out)
 
-    from smrlc_jax import bound_inputs
+    print(format_summary(summary, out))
+    return 0
 
-    print(
-        f"status {res.status} after {res.steps} steps ({t_tune:.1f} s; "
-        f"{problem.gradient_mode}-mode gradient ≈ {multiple:.1f}× a forward pass)"
-    )
-    print(
-        f"{key} loss (user's law): before {before:.4g}, tuned {after:.4g} "
-        f"(ratio {after / before:.3f})"
-    )
-    for tag in evs[key]:
-        ev = evs[key][tag]
-        last = ev["per_period_mean"]["rms_error"][-1]
-        text = ", ".join(
-            "none" if v is None else f"{1e3 * v:.4g}" for v in np.asarray(last).tolist()
-        )
-        print(
-            f"  {LABELS[tag]:>13}: last-period RMS error per joint (mrad | mm, batch mean) "
-            f"[{text}], diverged {ev['diverged']}/{ev['samples']}"
-        )
-    if rs is not None:
-        print(
-            f"random search ({baseline['evaluations']} evaluations, {setup.budget} budget): "
-            f"{key} loss {evs[key]['random_search']['loss']:.4g}"
-        )
-    if set(searches) - {"random"}:
-        print(format_baselines(summary["baselines"]))
-    print(
-        f"bound (sound, docs/theory.md §5): before "
-        f"{bound_inputs.format_bound(summary['bound_before'])}, after "
-        f"{bound_inputs.format_bound(summary['bound_after'])}"
-    )
-    print(f"  from {bound_inputs.describe_inputs(summary['bound_after'])}")
-    print(f"  `smrlc bound --config {out / 'tuned.toml'}` repeats it (its [bound] table)")
+
+def format_summary(summary: dict, out: Path | str | None = None) -> str:
+    """The lines ``smrlc tune`` prints at the end, from its ``summary.json`` alone (``smrlc
+    show`` prints the same); ``out``: the output folder, for the lines that name its files."""
+    from smrlc_jax import bound_inputs
     from smrlc_jax.cli_bound import format_sampled
 
-    after = summary["bound_after"]
-    print(
-        "  tuned gains' "
-        + format_sampled(after["sampled_loop"], after["ultimate_bound"] is not None)
+    key = summary["report_batch"]
+    evs = summary["evaluations"][key]
+    fmt = lambda v: "none" if v is None else f"{v:.4g}"
+    before, after = evs["before"]["loss"], evs["after"]["loss"]
+    ratio = summary.get("loss_ratio_after_over_before")
+    lines = [
+        f"status {summary['status']} after {summary['steps']} steps "
+        f"({summary['wall_s']['tune']:.1f} s; {summary['gradient_mode']}-mode gradient ≈ "
+        f"{summary['gradient_cost_multiple']:.1f}× a forward pass)",
+        f"{key} loss (user's law): before {fmt(before)}, tuned {fmt(after)}"
+        + ("" if ratio is None else f" (ratio {ratio:.3f})"),
+    ]
+    for tag, ev in evs.items():
+        last = ev["per_period_mean"]["rms_error"][-1]
+        text = ", ".join("none" if v is None else f"{1e3 * v:.4g}" for v in last)
+        lines.append(
+            f"  {LABELS.get(tag, tag):>13}: last-period RMS error per joint (mrad | mm, batch "
+            f"mean) [{text}], diverged {ev['diverged']}/{ev['samples']}"
+        )
+    baseline, baselines = summary.get("baseline"), summary.get("baselines")
+    if baseline is not None and "random_search" in evs:
+        lines.append(
+            f"random search ({baseline['evaluations']} evaluations, {baseline['budget']} "
+            f"budget): {key} loss {fmt(evs['random_search']['loss'])}"
+        )
+    if baselines and set(baselines) & {"cmaes", "bo"}:
+        lines.append(format_baselines(baselines))
+    b0, b1 = summary["bound_before"], summary["bound_after"]
+    lines.append(
+        f"bound (sound, docs/theory.md §5): before {bound_inputs.format_bound(b0)}, after "
+        f"{bound_inputs.format_bound(b1)}"
     )
+    if b1 and "inputs" in b1:
+        lines.append(f"  from {bound_inputs.describe_inputs(b1)}")
+    if out is not None:
+        lines.append(
+            f"  `smrlc bound --config {Path(out) / 'tuned.toml'}` repeats it (its [bound] table)"
+        )
+    if b1 and b1.get("sampled_loop") is not None:
+        lines.append(
+            "  tuned gains' " + format_sampled(b1["sampled_loop"], b1["ultimate_bound"] is not None)
+        )
     if "bound_note" in summary:
-        print(f"  note: {summary['bound_note']}")
-    print(f"wrote {out}/: {', '.join(summary['files'])} in {summary['wall_s']['total']:.0f} s")
-    return 0
+        lines.append(f"  note: {summary['bound_note']}")
+    if out is not None:
+        lines.append(
+            f"wrote {out}/: {', '.join(summary['files'])} in {summary['wall_s']['total']:.0f} s"
+        )
+    return "\n".join(lines)

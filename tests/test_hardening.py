@@ -274,6 +274,12 @@ def _tune_summary():
         "evaluations": {"train": {"before": ev, "after": {**ev, "loss": 0.5}}},
         "bound_before": {"ultimate_bound": 3e-3, "unit": "joint units (rad and m mixed)"},
         "bound_after": {"ultimate_bound": None},
+        "loss_ratio_after_over_before": 0.5,
+        "wall_s": {"tune": 1.5, "total": 2.0},
+        "gradient_mode": "reverse",
+        "gradient_cost_multiple": 3.0,
+        "baseline": None,
+        "baselines": None,
         "provenance": {"jax": "x"},
     }
 
@@ -301,7 +307,9 @@ def test_show_reads_sweep_tune_and_reproduce_files(small_toml, tmp_path, capsys)
     results.write_json(tmp_path / "tune" / "summary.json", _tune_summary())
     assert main(["show", str(tmp_path / "tune" / "summary.json")]) == 0
     shown = capsys.readouterr().out
-    assert "before 1, tuned 0.5" in shown and "before 0.003 joint units (rad and m mixed), after none" in shown
+    assert "before 1, tuned 0.5 (ratio 0.500)" in shown
+    assert "before 0.003 joint units (rad and m mixed), after none" in shown
+    assert "status converged after 3 steps (1.5 s; reverse-mode gradient ≈ 3.0× a forward" in shown
 
     sim_out = tmp_path / "r.json"
     assert _simulate(small_toml, sim_out) == 0

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from smrlc_jax import config, tune
+from smrlc_jax import cli_tune, config, tune
 from smrlc_jax.cli import main
 from smrlc_jax.disturbance import spec_from_dict
 from tests.conftest import small_config
@@ -123,7 +123,14 @@ LOSSES = {
 }
 
 
-@pytest.mark.parametrize("name", list(LOSSES))
+# The default suite checks the simulated loss with every penalty and the mix (CVaR of the max
+# error plus the bound): together every term; each loss alone in the slow suite.
+FD_DEFAULT = ("simulated_mean_rms_saturation_torque_chattering", "mix")
+
+
+@pytest.mark.parametrize(
+    "name", [n if n in FD_DEFAULT else pytest.param(n, marks=pytest.mark.slow) for n in LOSSES]
+)
 def test_gradient_matches_central_differences(name):
     loss = LOSSES[name]
     with jax.enable_x64(True):
@@ -192,7 +199,9 @@ def test_forward_mode_helper_equals_value_and_grad():
     assert tune.gradient_mode("forward", "cpu", 99) == "forward"
 
 
-@pytest.mark.parametrize("name", ["simulated_cvar_max", "mix"])
+@pytest.mark.parametrize(
+    "name", [pytest.param("simulated_cvar_max", marks=pytest.mark.slow), "mix"]
+)
 def test_forward_mode_gradient_equals_reverse_mode(name):
     """The tuning objective's gradient in forward mode (Problem.gradient = 'forward': nothing
     checkpointed) equals reverse mode's (remat on) in float64."""
@@ -227,6 +236,7 @@ def test_forward_mode_gradient_equals_reverse_mode(name):
         )
 
 
+@pytest.mark.slow  # compiles observe and the gradient three ways (~20 s of CPU)
 def test_grouped_observation_and_gradient_equal_one_vmap(monkeypatch):
     """observe in groups (lax.map over vmapped groups, last group padded) gives one vmap's
     per-sample results to float32 rounding (XLA vectorises a vmap of 2 and of 5 differently:
@@ -369,6 +379,9 @@ def test_tune_command_lowers_the_loss_and_writes_a_loadable_config(tmp_path, cap
     } == {k: v for k, v in original.items() if k not in ("gains", "experiment")}
     # tune's bound is `smrlc bound --config tuned.toml`'s: same number, same sources and units
     printed = capsys.readouterr().out
+    assert cli_tune.format_summary(summary, out) in printed  # the printed lines: summary.json's
+    assert main(["show", str(out / "summary.json")]) == 0  # and show renders them the same way
+    assert cli_tune.format_summary(summary) in capsys.readouterr().out
     after = summary["bound_after"]
     assert after["ultimate_bound"] is not None  # the illustrative constants give one here
     capsys.readouterr()
