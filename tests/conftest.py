@@ -8,9 +8,11 @@ import shutil
 import tempfile
 
 # A persistent JAX compilation cache for this test session, shared with the CLI subprocesses
-# that tests start (they inherit the environment): the same programs compiled by several
-# processes, or by several jax.jit objects of one process, are compiled once. Set before JAX is
-# imported (jax reads these at import); a directory given by the caller is used and kept.
+# that tests start and with the pytest-xdist workers (all inherit the environment of the main
+# process, which imports this file first): the same programs compiled by several processes, or
+# by several jax.jit objects of one process, are compiled once. Set before JAX is imported (jax
+# reads these at import); a directory given by the caller is used and kept. Two processes that
+# write one entry at once are safe: a reader that finds it unreadable compiles (JAX warns).
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     _cache = tempfile.mkdtemp(prefix="smrlc-jax-test-cache-")
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
@@ -48,6 +50,28 @@ def small_config(**sections):
     for sec, table in sections.items():
         merged.setdefault(sec, {}).update(table)
     return config.load(None, **merged)
+
+
+# The files with the most compilation first (CPU seconds, docs/testing.md): the two workers take
+# whole files (pyproject: --dist loadfile, --no-loadscope-reorder), so the long ones start at once
+# and the short ones fill in at the end instead of one worker finishing a long file alone.
+HEAVY_FIRST = (
+    "test_distributed",  # its subprocesses run while the rest of the file does
+    "test_reproduce",
+    "test_montecarlo",
+    "test_tune",
+    "test_sim",
+    "test_mjx",
+    "test_sweep",
+    "test_fused",
+    "test_sample_split",
+    "test_backend",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.stem, len(rank)))  # stable: order kept within
 
 
 @pytest.fixture(scope="session")

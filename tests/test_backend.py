@@ -50,6 +50,8 @@ def test_choice_and_its_errors(tiny):
         backend.choose(exp, backend="gpu")
 
 
+@pytest.mark.slow  # three sweeps, two of them in Pallas interpret mode (~16 s of CPU); the default
+# suite compares the backends on test_simulate_batch_on_either_backend
 def test_sweep_samples_agree_across_backends_chunks_and_devices(tiny):
     """Samples 0..7 of a spec with every model on: the fused backend equals XLA (float32, to the
     float32 spread of the sgn law), and on the fused backend chunks of 8 and 4 give the same bits."""

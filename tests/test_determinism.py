@@ -118,6 +118,8 @@ def _per_period(path: Path) -> dict:
     return json.loads(path.read_text())["per_period"]
 
 
+@pytest.mark.slow  # a fresh interpreter compiles anew (~17 s of CPU); in one process the same
+# config and seed are checked bit for bit by test_same_config_and_seed_twice_in_one_process
 def test_cli_records_are_bit_identical_in_and_across_processes(small_toml, tmp_path, capsys):
     """Twice through ``smrlc simulate`` here, once in a fresh interpreter: the same JSON numbers
     (JSON holds float64 repr of the float32 results: exact)."""

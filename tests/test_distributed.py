@@ -203,8 +203,12 @@ def disagreeing(config_path, tmp_path_factory):
 
 
 @pytest.fixture(scope="module", autouse=True)
-def _start_processes_first(two, unreachable, disagreeing):
-    return two, unreachable, disagreeing
+def _start_processes_first(request):
+    """Start the launches of the selected tests with the module's first test (the bad-input ones
+    run in the slow suite only)."""
+    wanted = {n for i in request.session.items if i.path == request.path for n in i.fixturenames}
+    names = [f for f in ("two", "unreachable", "disagreeing") if f in wanted]
+    return [request.getfixturevalue(f) for f in names]
 
 
 @pytest.fixture(scope="module")
@@ -276,6 +280,8 @@ def _one_line(err: str) -> str:
     return own[0]
 
 
+# The coordinator's failures start processes of their own (~5 s of CPU each): slow suite.
+@pytest.mark.slow
 def test_unreachable_coordinator_times_out_with_a_message(unreachable):
     assert unreachable.wait() == [2], unreachable.logs()
     line = _one_line(unreachable.err(0))
@@ -284,6 +290,7 @@ def test_unreachable_coordinator_times_out_with_a_message(unreachable):
     assert not (unreachable.tmp / "out").exists()
 
 
+@pytest.mark.slow
 def test_processes_that_disagree_on_the_count_all_stop(disagreeing):
     assert disagreeing.wait() == [2, 2], disagreeing.logs()
     own = _one_line(disagreeing.err(1))
@@ -294,6 +301,7 @@ def test_processes_that_disagree_on_the_count_all_stop(disagreeing):
     assert not (disagreeing.tmp / "out").exists()
 
 
+@pytest.mark.slow
 def test_fewer_processes_than_the_count_times_out(config_path, tmp_path):
     """Process 0 of 2 started alone: it waits ``--distributed-timeout`` s, then exits 2."""
     dist = _dist(_free_port(), 2, 0, SHORT_TIMEOUT_S)

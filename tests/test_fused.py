@@ -128,7 +128,13 @@ VARIANTS = {
 }
 
 
-@pytest.mark.parametrize("name", list(VARIANTS))
+# smc_literal in the slow suite: pd_a1 keeps a controller without learning (and a = 1) here.
+SLOW_VARIANTS = ("smc_literal",)
+
+
+@pytest.mark.parametrize(
+    "name", [pytest.param(v, marks=pytest.mark.slow) if v in SLOW_VARIANTS else v for v in VARIANTS]
+)
 def test_options_float64(name):
     v = VARIANTS[name]
     cfg = small_config(
@@ -178,7 +184,9 @@ def _user_plant():
     )
 
 
-@pytest.mark.parametrize("plant_name", ["rtz_lagrangian", "planar2_lagrangian"])
+@pytest.mark.parametrize(
+    "plant_name", ["rtz_lagrangian", pytest.param("planar2_lagrangian", marks=pytest.mark.slow)]
+)
 def test_lagrangian_plants_float64(plant_name):
     """The autodiff plants (C from M(q) by Christoffel symbols, G = ∇U) in the kernel: one JVP
     per joint in place of the Jacobian; equal to vmap(simulate) to rounding."""
@@ -297,7 +305,7 @@ def _vmap_all(exp, gains, params, nominal, dist, keys):
     return jax.tree_util.tree_map(np.asarray, jax.jit(f)(params, dist, keys))
 
 
-@pytest.mark.parametrize("plant_name", ["rtz", "planar2"])
+@pytest.mark.parametrize("plant_name", ["rtz", pytest.param("planar2", marks=pytest.mark.slow)])
 def test_every_disturbance_float64(plant_name):
     """Stribeck friction, mass changes, q0 offset, periodic torque, torque steps, white torque
     noise, measurement noise and quantisation: the kernel equals vmap(simulate), the noise draws

@@ -100,7 +100,10 @@ def _evaluate(name, states):
         return jax.tree_util.tree_map(np.asarray, f(p, *(jnp.asarray(x) for x in states)))
 
 
-@pytest.mark.parametrize("name,analytic,slides", [("rtz", RTZ, (1,)), ("planar2", PLANAR2, ())])
+@pytest.mark.parametrize(
+    "name,analytic,slides",
+    [("rtz", RTZ, (1,)), pytest.param("planar2", PLANAR2, (), marks=pytest.mark.slow)],
+)  # planar2: its own MJX program (~6 s of CPU); the C engine checks it in the default suite
 def test_matches_analytic_plant_float64(name, analytic, slides):
     """M(q), C q̇ + G, friction, q̈, the end effector and one ZOH interval (Δt = 1 ms in 4
     substeps) at random states."""
@@ -258,6 +261,7 @@ def _puma_dh(q):
     return M, G, frames[-1][:3, 3]
 
 
+@pytest.mark.slow  # the 6-DOF MJX program (~8 s of CPU)
 def test_arm6_matches_puma560_dh_table_float64():
     """M(q), G(q) and the wrist centre at random q (its own small program: M, the bias at q̇ = 0
     and the site, a third of the compilation of ``_quantities``)."""
@@ -496,6 +500,7 @@ _DROP_XML = """<mujoco model="drop"><option timestep="0.001"/>
 CONTACT_ATOL = 1e-4  # m/s²: MJX's constraint solver against the C engine's, on a resting box
 
 
+@pytest.mark.slow  # MJX forward with its constraint solver: a program of its own (~6 s of CPU)
 def test_constraints_only_when_allowed_and_then_through_mjx_forward():
     """A box on a floor: rejected by default; with allow_constraints its q̈ is MuJoCo's: free
     fall above the floor, pushed back up when it sinks in."""

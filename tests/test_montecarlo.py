@@ -126,10 +126,16 @@ def sharded(tmp_path_factory):
 
 
 @pytest.fixture(scope="module", autouse=True)
-def _start_sharded_first(sharded):
-    return sharded
+def _start_sharded_first(request):
+    """Start the 8-device child with the module's first test, when its test is selected."""
+    if any(
+        i.name == "test_sharded_over_8_cpu_devices_equals_one_device" for i in request.session.items
+    ):
+        return request.getfixturevalue("sharded")
+    return None
 
 
+@pytest.mark.slow  # a second process compiles the sweep for 8 devices (~25 s of CPU)
 def test_sharded_over_8_cpu_devices_equals_one_device(sharded, chunked):
     proc, out = sharded
     _, err = proc.communicate(timeout=300)

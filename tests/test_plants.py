@@ -21,7 +21,12 @@ def _states(plant, n=16, seed=0):
     return jnp.asarray(q, jnp.float32), jnp.asarray(qd, jnp.float32)
 
 
-@pytest.mark.parametrize("closed,lagr", [(RTZ, RTZ_LAGRANGIAN), (PLANAR2, PLANAR2_LAGRANGIAN)])
+# planar2's closed forms against its Lagrangian in the slow suite (a compilation each); its
+# skew symmetry (Condition 2) is checked in the default suite
+@pytest.mark.parametrize(
+    "closed,lagr",
+    [(RTZ, RTZ_LAGRANGIAN), pytest.param(PLANAR2, PLANAR2_LAGRANGIAN, marks=pytest.mark.slow)],
+)
 def test_christoffel_equals_closed_form(closed, lagr):
     p = closed.default_params()
     q, qd = _states(closed)
@@ -35,7 +40,10 @@ def test_christoffel_equals_closed_form(closed, lagr):
 
 @pytest.mark.parametrize(
     "closed,lagr,module",
-    [(RTZ, RTZ_LAGRANGIAN, rtz), (PLANAR2, PLANAR2_LAGRANGIAN, planar2)],
+    [
+        (RTZ, RTZ_LAGRANGIAN, rtz),
+        pytest.param(PLANAR2, PLANAR2_LAGRANGIAN, planar2, marks=pytest.mark.slow),
+    ],
 )
 def test_closed_form_bias_equals_matrix_form(closed, lagr, module):
     """C q̇ + G: the closed-form vector equals the closed-form C's and the Christoffel C's matrix

@@ -232,6 +232,7 @@ def test_end_to_end_summary_schema(reproduced):
     assert smc == {"literal", "normalized"}
 
 
+@pytest.mark.slow  # a second whole reproduction (--force); the refusal without it is checked above
 def test_end_to_end_again_needs_force(reproduced, capsys):
     rc, out = reproduced
     assert cli.main(["reproduce", "--out", str(out), "--periods", str(E2E_PERIODS)]) == 2

@@ -123,8 +123,12 @@ def test_loss_reads_only_what_the_loss_uses():
     [
         # the plain mean: also split over two real devices (slow suite) and in evaluate's check
         pytest.param(tune.SimLoss(), marks=pytest.mark.slow, id="mean-rms"),
+        # the gradient of 16 samples twice (~40 s of CPU); the split's pullback is checked on a
+        # toy map (test_map_vjp_equals_vjp_of_the_whole) and its forward on the tuning loss
+        # (test_evaluate_split_equals_one_device) in the default suite
         pytest.param(
             tune.SimLoss(error="ee_max", reduce="cvar", alpha=0.25, torque_rms=0.05),
+            marks=pytest.mark.slow,
             id="cvar-ee-torque",
         ),
     ],

@@ -108,6 +108,7 @@ def test_tuning_penalty_is_zero_when_stable_and_its_gradient_matches_differences
     np.testing.assert_allclose(g, fd, rtol=1e-3, atol=1e-4 * np.max(np.abs(g)))
 
 
+@pytest.mark.slow  # a simulation of the default experiment (~6 s of CPU)
 def test_tuning_penalty_enters_the_loss_past_the_edge():
     """In a tuning loss the term is reported and moves the value, at 10× K (unstable)."""
     from smrlc_jax import tune

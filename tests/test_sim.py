@@ -92,10 +92,11 @@ def test_matches_numpy_reference_float64(controller, law, extra):
 
 
 def test_jit_equals_no_jit():
-    """One 0.25 s period at 500 Hz (125 steps, 10 shape functions of span 0.1 s, so learning
+    """One 0.25 s period at 200 Hz (50 steps, 10 shape functions of span 0.1 s, so learning
     acts), compiled and run op by op (op by op costs ~0.1 s per step: kept short)."""
     tiny = small_config(
         experiment={"periods": 1},
+        timing={"dt": 0.005},
         trajectory={"T": 0.25, "v_max": 3.2},
         learning={"N": 10, "kernel_span": 0.1, "kernel_slope": 20.0},
     )

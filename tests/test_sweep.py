@@ -123,6 +123,7 @@ def test_load_resolves_and_overrides(config_path):
         assert ex.samples >= 128 and ex.base.experiment.periods == 10
 
 
+@pytest.mark.slow  # a sweep of its own; the offset in ε is checked by test_cli_bound and test_theorem
 def test_bound_of_a_boundary_layer_sweep_includes_the_layer_offset(tmp_path):
     """ε of the sweep's bound is max(0, L0 − q_m)²/(2k_m) + Σ q_i δ_i under the boundary layer
     (docs/theory.md §5), and the same number as ``smrlc bound`` gives for these constants."""
