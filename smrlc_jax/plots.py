@@ -32,9 +32,11 @@ def _figure(nrows: int, ncols: int = 1, *, size=(8.0, 3.0), sharex=False, sharey
     return fig, axes
 
 
-def _save(fig: Figure, path: str | Path) -> Path:
+def save(fig: Figure, path: str | Path, dpi: int = DPI) -> Path:
+    """Write ``fig`` atomically (a temporary file renamed over ``path``: an interrupted run leaves
+    the old figure or the new one, never half of one), in the format of the suffix (PNG)."""
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=DPI)
+    fig.savefig(buf, format=Path(path).suffix.lstrip(".") or "png", dpi=dpi)
     return write_atomic(path, buf.getvalue())
 
 
@@ -71,7 +73,7 @@ def time_series(
     axes[-1, 0].set_xlabel(xlabel)
     if title:
         fig.suptitle(title, fontsize=10)
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def path_tracking(
@@ -130,7 +132,7 @@ def path_tracking(
             ax.legend(fontsize=8, loc="upper right")
     if title:
         fig.suptitle(title, fontsize=10)
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def per_period(
@@ -170,7 +172,7 @@ def per_period(
                    ncols=min(5, len(legend)), fontsize=8)  # fmt: skip
     if title:
         fig.suptitle(title, fontsize=10)
-    return _save(fig, path)
+    return save(fig, path)
 
 
 # --- smrlc tune ------------------------------------------------------------------------------
@@ -203,7 +205,7 @@ def optimiser_trace(
         ax.set_xlabel(xlabel)
     if title:
         fig.suptitle(title, fontsize=10)
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def overlay(
@@ -237,7 +239,7 @@ def overlay(
         fig.get_layout_engine().set(rect=(0, 0.06, 1, 0.94))
     if title:
         fig.suptitle(title, fontsize=10)
-    return _save(fig, path)
+    return save(fig, path)
 
 
 # --- smrlc simulate and smrlc compare ---------------------------------------------------------
@@ -327,7 +329,7 @@ def error_per_period(
     fig.legend(handles, labels, loc="outside lower center", ncols=min(4, len(labels)), fontsize=8)
     if title:
         fig.suptitle(title, fontsize=10)
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def period_signals(
@@ -371,7 +373,7 @@ def period_signals(
                 ax.sharex(axes[0, j])
     if title:
         fig.suptitle(title, fontsize=10)
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def simulate_figures(rec: Mapping, trace, out: str | Path) -> list[Path]:

@@ -157,8 +157,7 @@ def histogram(
 
 
 def save(fig: Figure, path: str | Path) -> Path:
-    """Write ``fig`` (PNG at 120 dpi unless the suffix says otherwise)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    return path
+    """Write ``fig`` atomically at 120 dpi (``plots.save``)."""
+    from smrlc_jax.plots import save
+
+    return save(fig, path, dpi=120)
