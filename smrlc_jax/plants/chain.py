@@ -20,10 +20,9 @@ centres of mass, inertia axes) are Python numbers folded at trace time, so multi
 their zeros and ones are not emitted, and the traced values (q, q̇, the parameters) are scalars
 under ``jax.vmap`` or, in the per-joint form (``smrlc_jax.joints``), one (block,) array of
 rollouts each. The same code therefore runs under XLA and in the fused Pallas kernel
-(``Plant.per_joint``), in float32 and float64. Like MJX programs, these long straight-line
-programs compile and run faster on the CPU with XLA's fusion emitters off (the PUMA arm: half the
-compile time, 1.3-2.6× the steps/s, benchmarks/RESULTS.md), so the plant names that option
-(``Plant.cpu_compiler_options``).
+(``Plant.per_joint``), in float32 and float64. Its programs compile with XLA's defaults, as the
+analytic plants' do (XLA's CPU fusion emitters off, which MJX plants need, gave the same or lower
+steps/s here: benchmarks/RESULTS.md, "Chain plant").
 
 Frames: the spatial vectors are those of R. Featherstone, *Rigid Body Dynamics Algorithms*
 (Springer 2008), ch. 2-3 (motion (ω, v) with v the velocity of the point at the frame's origin,
@@ -767,6 +766,5 @@ def _plant(chain: ChainModel, name: str) -> Plant:
         inverse_kinematics=ik,
         bias_fn=bias,
         acceleration_fn=acceleration,
-        cpu_compiler_options=pmjx.CPU_COMPILER_OPTIONS,
         per_joint=True,
     )
