@@ -187,7 +187,14 @@ def _c_engine(plant, states):
 
 
 @pytest.mark.parametrize(
-    "name", ["rtz", "planar2", "arm6", "odd", pytest.param("ur5", marks=pytest.mark.slow)]
+    "name",
+    [
+        "rtz",
+        "planar2",
+        "odd",  # every geometric case of the chain code; the PUMA and the UR5 add only joints
+        pytest.param("arm6", marks=pytest.mark.slow),
+        pytest.param("ur5", marks=pytest.mark.slow),
+    ],
 )
 def test_matches_c_engine_float64(name):
     """M(q), C q̇ + G, G, q̈ and the end-effector site against mj_forward at random states."""
@@ -201,7 +208,7 @@ def test_matches_c_engine_float64(name):
         _close(got[k], want[k], TOL_F64, k)
 
 
-@pytest.mark.parametrize("name", ["rtz", "arm6"])
+@pytest.mark.parametrize("name", ["rtz", "odd"])
 def test_mass_matrix_symmetric_positive_definite(name):
     _, got = _default_results(name)
     M = got["M"]
@@ -211,12 +218,8 @@ def test_mass_matrix_symmetric_positive_definite(name):
 
 @pytest.mark.parametrize(
     "name",
-    [
-        "rtz",  # MJX of rtz and planar2 compiled (and shared) by tests/test_mjx.py
-        "planar2",
-        pytest.param("arm6", marks=pytest.mark.slow),  # MJX arm6: a minute to compile
-        pytest.param("ur5", marks=pytest.mark.slow),
-    ],
+    # MJX compiles for a minute or more; the C engine tests above are the quick equivalent
+    [pytest.param(n, marks=pytest.mark.slow) for n in ("rtz", "planar2", "arm6", "ur5")],
 )
 def test_matches_mjx_float64(name):
     """The same quantities from the MJX plant of the same model, same states."""
@@ -330,19 +333,39 @@ def _load(name, plant=None, small=True, **sections):
     return config.from_dict(raw, name=name, base_dir=EXPERIMENTS)
 
 
+def _assert_same_metrics(a, b, rtol):
+    for k in ("max_abs_error", "rms_error", "rms_s", "max_abs_torque", "ee_max_error"):
+        x, y = np.asarray(getattr(a.metrics, k)), np.asarray(getattr(b.metrics, k))
+        np.testing.assert_allclose(x, y, rtol=rtol, atol=0, err_msg=k)
+
+
+def test_closed_loop_matches_closed_form_float64():
+    """The conftest circle (3 periods of 1000 steps, SMRLC) on the chain of rtz.xml, its 1e-12
+    kg m² zeroed, and on rtz.py (the conftest run): the same per-period errors and torques to
+    rounding."""
+    from tests.conftest import small_config
+
+    with jax.enable_x64(True):
+        ch = _load("rtz_circle_mjx", plant="chain", experiment={"dtype": "float64"})
+        ana = small_config(experiment={"dtype": "float64"})
+        # SMRLC uses no model: the nominal parameters are not passed (tests/test_mjx.py's run)
+        rc = simulate_jit(ch.experiment, ch.gains, _no_tiny_inertias(ch.plant_params))
+        ra = simulate_jit(ana.experiment, ana.gains, ana.plant_params)
+    _assert_same_metrics(rc, ra, CLOSED_LOOP_RTOL_F64)
+    assert not bool(rc.diverged)
+
+
+@pytest.mark.slow  # the MJX closed loop: a minute or more to compile
 def test_closed_loop_matches_mjx_float64():
-    """The conftest circle on rtz.xml (3 periods of 1000 steps, SMRLC) through the chain and
-    the MJX plants: the same per-period errors and torques to rounding (the MJX run is
-    tests/test_mjx.py's, compiled once)."""
+    """The same circle on rtz.xml through the chain and the MJX plants: the same per-period
+    errors and torques to rounding."""
     with jax.enable_x64(True):
         ch = _load("rtz_circle_mjx", plant="chain", experiment={"dtype": "float64"})
         mj = _load("rtz_circle_mjx", experiment={"dtype": "float64"})
         assert ch.experiment.plant is chain.from_mjx(mj.experiment.plant)
         rc = simulate_jit(ch.experiment, ch.gains, ch.plant_params)
         rm = simulate_jit(mj.experiment, mj.gains, mj.plant_params)
-    for k in ("max_abs_error", "rms_error", "rms_s", "max_abs_torque", "ee_max_error"):
-        a, b = np.asarray(getattr(rc.metrics, k)), np.asarray(getattr(rm.metrics, k))
-        np.testing.assert_allclose(a, b, rtol=CLOSED_LOOP_RTOL_F64, atol=0, err_msg=k)
+    _assert_same_metrics(rc, rm, CLOSED_LOOP_RTOL_F64)
     assert not bool(rc.diverged)
 
 
