@@ -288,7 +288,7 @@ def test_float32_close_to_float64(name):
         _close(got[k], want[k], F32_TOL, k)
 
 
-@pytest.mark.slow  # a gradient of the 6-joint step: ~20 s to compile on 2 cores
+@pytest.mark.slow  # a gradient of the 6-joint step: ~1 min to compile on 2 busy cores
 def test_grad_of_one_step_matches_finite_differences_float64():
     """d/d(u scale) and d/d(link-2 mass) of a weighted sum of (q, q̇) after one 1 ms step (2
     substeps) of the PUMA's chain plant at random states, against central differences."""
@@ -369,7 +369,7 @@ def test_closed_loop_matches_mjx_float64():
     assert not bool(rc.diverged)
 
 
-@pytest.mark.slow  # the kernel in interpret mode: ~20 s to compile on 2 cores
+@pytest.mark.slow  # the kernel in interpret mode: ~10 s on 2 busy cores
 def test_fused_kernel_matches_xla_float64():
     """The chain plant of rtz.xml in the fused kernel (interpret mode on a CPU) against
     vmap(simulate), a batch of 3 over the friction in blocks of 2, 2 periods."""
@@ -392,7 +392,7 @@ def _cross_lowering_available():
     return available()
 
 
-@pytest.mark.slow  # lowering the 6-joint kernel: ~15 s on 2 cores
+@pytest.mark.slow  # lowering the 6-joint kernel: ~6 s on 2 busy cores
 @pytest.mark.skipif(not _cross_lowering_available(), reason="needs a GPU or jaxlib ≤ 0.10.2")
 def test_fused_kernel_of_the_puma_lowers_to_triton():
     """The kernel of arm6_joint_chain.toml lowers to Triton IR (cross-lowering for CUDA without
