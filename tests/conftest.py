@@ -57,15 +57,17 @@ def small_config(**sections):
 # and the short ones fill in at the end instead of one worker finishing a long file alone.
 HEAVY_FIRST = (
     "test_distributed",  # its subprocesses run while the rest of the file does
-    "test_reproduce",
-    "test_montecarlo",
     "test_tune",
-    "test_sim",
-    "test_mjx",
-    "test_sweep",
     "test_fused",
-    "test_sample_split",
-    "test_backend",
+    "test_montecarlo",
+    "test_sim",
+    "test_chain",
+    "test_mjx",
+    "test_grad_cost",
+    "test_sweep",
+    "test_plants",
+    "test_theorem",
+    "test_reproduce",
 )
 
 

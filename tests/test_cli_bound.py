@@ -205,6 +205,7 @@ def test_option_like_value_is_an_argparse_error(capsys):
     assert "--K" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # two fresh interpreters (~7 s of CPU); the command runs in-process above
 def test_console_script_exit_codes():
     cmd = [sys.executable, "-m", "smrlc_jax", "bound"]
     ok = subprocess.run([*cmd, *EXAMPLE_INPUTS, "--json"], capture_output=True, text=True)

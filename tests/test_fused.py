@@ -128,8 +128,9 @@ VARIANTS = {
 }
 
 
-# smc_literal in the slow suite: pd_a1 keeps a controller without learning (and a = 1) here.
-SLOW_VARIANTS = ("smc_literal",)
+# In the slow suite: smc_literal (pd_a1 keeps a controller without learning, and a = 1, here)
+# and smrlc_robust_rk4 (the robust terms and RK4; test_sim checks them on the XLA loop).
+SLOW_VARIANTS = ("smc_literal", "smrlc_robust_rk4")  # ~8 and ~12 s of CPU
 
 
 @pytest.mark.parametrize(

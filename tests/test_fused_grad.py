@@ -214,6 +214,7 @@ def test_dense_learning_layouts_are_refused_with_the_reason():
     assert two - one == 2 * (7 * 3 + 3 * 10)  # 2 more periods × (carry + the store)
 
 
+@pytest.mark.slow  # the adjoint kernel in interpret mode, 3 steps twice (~48 s of CPU)
 def test_tune_with_the_fused_gradient_gives_the_xla_history():
     """``tune.tune`` with gradient 'fused' (the kernel's reverse mode) against 'reverse' (XLA):
     the same losses, gradient norms and accepted steps, float64, with the surrogate, a CVaR and

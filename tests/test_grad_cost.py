@@ -69,7 +69,8 @@ def _grad_f32(remat) -> np.ndarray:
 
 @pytest.mark.parametrize(
     "remat",
-    [True, NESTED]
+    # NESTED here; True (tune's default) is checked against central differences below
+    [pytest.param(True, marks=pytest.mark.slow), NESTED]
     + [pytest.param(r, marks=pytest.mark.slow) for r in ("block", "learning")],  # 2 compilations
 )
 def test_gradient_equal_with_and_without_checkpointing_float32(remat):
@@ -78,7 +79,7 @@ def test_gradient_equal_with_and_without_checkpointing_float32(remat):
     np.testing.assert_allclose(_grad_f32(remat), ref, rtol=2e-4, atol=1e-7, err_msg=str(remat))
 
 
-@pytest.mark.parametrize("remat", [True, NESTED])
+@pytest.mark.parametrize("remat", [True, pytest.param(NESTED, marks=pytest.mark.slow)])
 def test_gradient_with_checkpointing_matches_central_differences_float64(remat):
     with jax.enable_x64(True):
         cfg, exp = _exp(remat, experiment={"periods": 2})

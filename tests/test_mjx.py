@@ -175,7 +175,12 @@ def _full_m(m, d):
 
 @pytest.mark.parametrize(
     "name",
-    ["rtz", "planar2", pytest.param("arm6", marks=pytest.mark.slow)],  # arm6: a minute to compile
+    # planar2 (~16 s of CPU, its MJX program) and arm6 (a minute to compile): slow suite
+    [
+        "rtz",
+        pytest.param("planar2", marks=pytest.mark.slow),
+        pytest.param("arm6", marks=pytest.mark.slow),
+    ],
 )
 def test_matches_c_engine_float64(name):
     """mj_forward's M, qfrc_bias, qacc and site, and one control interval as ZOH_SUBSTEPS
@@ -313,6 +318,7 @@ def test_christoffel_coriolis_float64(name, analytic):
 # --- parameters are traced -------------------------------------------------------------------
 
 
+@pytest.mark.slow  # ~7 s of CPU; the closed loop above checks the MJX plant numerically
 def test_parameters_are_traced_not_baked_in():
     """New masses, gear, damping and Coulomb levels reach M and q̈ with no recompilation; vmap
     over the mass equals a Python loop."""
@@ -352,6 +358,7 @@ def test_parameters_are_traced_not_baked_in():
 # --- gradients of a closed-loop rollout ------------------------------------------------------
 
 
+@pytest.mark.slow  # ~17 s of CPU (float64 MJX step and its VJP); test_sim checks the loop's gradient
 def test_grad_of_one_plant_step_matches_finite_differences_float64():
     """d/d(u scale) and d/d(M4) of a weighted sum of (q, q̇) after one step of the MJX plant
     (one substep of the model's timestep) at random states: the small version of the

@@ -200,8 +200,8 @@ def test_forward_mode_helper_equals_value_and_grad():
 
 
 @pytest.mark.parametrize(
-    "name", [pytest.param("simulated_cvar_max", marks=pytest.mark.slow), "mix"]
-)
+    "name", [pytest.param(n, marks=pytest.mark.slow) for n in ("simulated_cvar_max", "mix")]
+)  # ~7 s of CPU each: the CPU takes reverse mode (checked against differences above)
 def test_forward_mode_gradient_equals_reverse_mode(name):
     """The tuning objective's gradient in forward mode (Problem.gradient = 'forward': nothing
     checkpointed) equals reverse mode's (remat on) in float64."""
