@@ -381,10 +381,17 @@ def test_cli_sweep_on_the_ur5(tmp_path):
     assert summary["samples"] == 4, summary.keys()
 
 
-@pytest.mark.slow
+@pytest.mark.slow  # the gradient through the MJX loop: 13 min on 2 busy cores
 def test_cli_tune_on_the_ur5(tmp_path):
     tomli_w = pytest.importorskip("tomli_w")
-    cfg = _tiny_ur5(tmp_path, experiment={"periods": 2})
+    cfg = _tiny_ur5(  # one 0.5 s period, learning every step: the gradient's program is the
+        # smallest (a = 5 repeats the MJX step five times in the loop body)
+        tmp_path,
+        experiment={"periods": 1},
+        timing={"a": 1},
+        trajectory={"T": 0.5},
+        learning={"N": 5, "kernel_slope": 20.0, "kernel_span": 0.1},
+    )
     raw = {
         "tune": {
             "experiment": str(cfg),
