@@ -79,7 +79,7 @@ def test_method_list_is_validated(value, match):
         baselines.check_methods(value)
 
 
-def test_methods_default_and_conflict(tmp_path, capsys):
+def test_methods_default_and_conflict(tmp_path):
     from smrlc_jax import cli_tune
 
     cfg, _ = _tiny_tuning(tmp_path)
@@ -89,8 +89,8 @@ def test_methods_default_and_conflict(tmp_path, capsys):
     cfg, _ = _tiny_tuning(tmp_path, baseline={"methods": ["cmaes", "bo"]})
     assert cli_tune.read_setup(cfg).methods == ("cmaes", "bo")
     cfg, _ = _tiny_tuning(tmp_path, baseline={"random_search": False, "methods": ["random"]})
-    rc = main(["tune", "--config", str(cfg), "--out", str(tmp_path / "o"), "--quiet"])
-    assert rc == 2 and "lists 'random' but random_search = false" in capsys.readouterr().err
+    with pytest.raises(ConfigError, match="lists 'random' but random_search = false"):
+        cli_tune.read_setup(cfg)
 
 
 def test_missing_package_names_the_extra(tmp_path, capsys, monkeypatch):
