@@ -381,13 +381,16 @@ def test_cli_sweep_on_the_ur5(tmp_path):
     assert summary["samples"] == 4, summary.keys()
 
 
-@pytest.mark.slow  # the gradient through the MJX loop: 13 min on 2 busy cores
+@pytest.mark.slow
 def test_cli_tune_on_the_ur5(tmp_path):
+    """Tuning on the UR5 URDF through its closed-form chain plant (plants/chain.py, the same
+    model and parameters): the gradient through the MJX loop compiles for about 13 minutes on 2
+    busy cores, the chain plant's in a fraction of that (simulate and sweep above run MJX)."""
     tomli_w = pytest.importorskip("tomli_w")
     cfg = _tiny_ur5(  # one 0.5 s period, learning every step: the gradient's program is the
-        # smallest (a = 5 repeats the MJX step five times in the loop body)
+        # smallest
         tmp_path,
-        experiment={"periods": 1},
+        experiment={"periods": 1, "plant": "chain"},
         timing={"a": 1},
         trajectory={"T": 0.5},
         learning={"N": 5, "kernel_slope": 20.0, "kernel_span": 0.1},
@@ -411,7 +414,9 @@ def test_cli_tune_on_the_ur5(tmp_path):
     history = json.loads((out / "history.json").read_text())
     assert len(history) == 2 and all(np.isfinite(h["loss"]) for h in history)
     tuned = config.load(out / "tuned.toml")
-    assert tuned.experiment.plant is _ur5() and tuned.experiment.torque_limit == UR5_EFFORT
+    assert tuned.experiment.plant.name.startswith("chain")
+    assert tuned.experiment.plant.joint_names == UR5_JOINTS
+    assert tuned.experiment.torque_limit == UR5_EFFORT
 
 
 @pytest.mark.slow  # 3 periods of 4 s at 1 kHz × 2 substeps of the 6-joint MJX arm
