@@ -241,6 +241,9 @@ def _assert_same_bits(out: Path, ref: Path) -> None:
 # --- two processes: the same bits as one ----------------------------------------------------
 
 
+# Two processes of two devices and the one-process reference (~36 s of CPU): slow suite, with
+# the four-process run; the default suite keeps the settings and the refusals before start.
+@pytest.mark.slow
 def test_two_processes_give_the_one_process_bits(two, reference):
     codes = two.wait()
     assert codes == [0, 0], two.logs()
@@ -259,6 +262,7 @@ def test_two_processes_give_the_one_process_bits(two, reference):
     assert (one["processes"], one["devices"]) == (1, 1) and "distributed" not in one
 
 
+@pytest.mark.slow
 def test_interrupted_distributed_sweep_resumes_to_the_same_bits(two, reference):
     assert two.wait() == [0, 0], two.logs()
     err = two.err(0)

@@ -69,8 +69,9 @@ def _grad_f32(remat) -> np.ndarray:
 
 @pytest.mark.parametrize(
     "remat",
-    # NESTED here; True (tune's default) is checked against central differences below
-    [pytest.param(True, marks=pytest.mark.slow), NESTED]
+    # ~14 s of CPU with its reference: slow suite; the default suite checks tune's default
+    # (True) against central differences below and the forward bit for bit above
+    [pytest.param(r, marks=pytest.mark.slow) for r in (True, NESTED)]
     + [pytest.param(r, marks=pytest.mark.slow) for r in ("block", "learning")],  # 2 compilations
 )
 def test_gradient_equal_with_and_without_checkpointing_float32(remat):

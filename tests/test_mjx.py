@@ -118,6 +118,7 @@ def test_matches_analytic_plant_float64(name, analytic, slides):
         _close(got[k], want[k], ANALYTIC_RTOL_F64, ANALYTIC_ATOL_F64, k)
 
 
+@pytest.mark.slow  # ~14 s of CPU; the plant's quantities and one ZOH interval are checked above
 def test_mjx_rtz_circle_matches_analytic_closed_loop_float64():
     """The conftest circle (3 periods) on both plants: the same per-period errors and torques."""
     with jax.enable_x64(True):

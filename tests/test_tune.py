@@ -123,9 +123,9 @@ LOSSES = {
 }
 
 
-# The default suite checks the simulated loss with every penalty and the mix (CVaR of the max
-# error plus the bound): together every term; each loss alone in the slow suite.
-FD_DEFAULT = ("simulated_mean_rms_saturation_torque_chattering", "mix")
+# The default suite checks the simulated loss with every penalty (the bound's gradient is checked
+# in test_theorem); each other loss, the mix included, in the slow suite.
+FD_DEFAULT = ("simulated_mean_rms_saturation_torque_chattering",)
 
 
 @pytest.mark.parametrize(
