@@ -54,12 +54,12 @@ def drawn(monkeypatch):
     """The Figure objects the plot functions save (rendered, so that limits and ticks are final)."""
     figs = []
 
-    def keep(fig, path):
+    def keep(fig, path, dpi=None):
         fig.canvas.draw()
         figs.append(fig)
         return path
 
-    monkeypatch.setattr(plots, "_save", keep)
+    monkeypatch.setattr(plots, "save", keep)
     return figs
 
 
