@@ -45,7 +45,10 @@ class Plant:
 
     mass_matrix(p, q) -> (n, n); coriolis(p, q, q̇) -> (n, n) in the Christoffel form (Eq. 16);
     gravity(p, q) -> (n,); friction(p, q̇) -> (n,); forward_kinematics(q) -> (m,) Cartesian
-    end-effector position in m (or None); inverse_kinematics(x) -> (n,) (or None).
+    end-effector position in m (or None); inverse_kinematics(x) -> (n,) (or None);
+    site_rotation(q) -> (3, 3) the end-effector frame's axes in world coordinates (its columns;
+    dimensionless), the orientation that goes with forward_kinematics' position (or None; Cartesian
+    paths with orientations need it, ``smrlc_jax.paths``).
     cpu_compiler_options: XLA options, as (name, value) pairs, for compiling this plant's
     programs on the CPU (``smrlc_jax.compile_options``; the MJX plants name some).
     per_joint: the functions also take ``Joints`` (``smrlc_jax.joints``): q, q̇, u and the
@@ -68,6 +71,7 @@ class Plant:
     mass_diagonal: Callable | None = None
     cpu_compiler_options: tuple[tuple[str, object], ...] = ()
     per_joint: bool = False
+    site_rotation: Callable | None = None
 
     @property
     def n_dof(self) -> int:

@@ -194,7 +194,9 @@ class ChainModel:
 
     site: (link index, position (3,) m in that link's frame) of the end-effector site, or None
     (site on the world: a constant position, or no site); gain (n,): the actuators' fixed gains;
-    ctrl_range, force_range, qfrc_range: (lo, hi) per joint (±inf where the model sets none)."""
+    ctrl_range, force_range, qfrc_range: (lo, hi) per joint (±inf where the model sets none);
+    site_axes: the site frame's axes (3 × 3, columns) in the frame of its link (of the world
+    when ``site_world`` is set), or None without a site."""
 
     info: pmjx.MJXModel
     links: tuple[Link, ...]
@@ -205,6 +207,7 @@ class ChainModel:
     ctrl_range: tuple
     force_range: tuple
     qfrc_range: tuple
+    site_axes: tuple | None = None
 
 
 _DESCRIPTIONS: dict[Plant, ChainModel] = {}
@@ -391,11 +394,12 @@ def _read_chain(info: pmjx.MJXModel) -> ChainModel:
                 bodies=tuple(lumped[k]),
             )
         )
-    site = site_world = None
+    site = site_world = site_axes = None
     if info.site >= 0:
         sb = int(m.site_bodyid[info.site])
         R, t, lk = pose[sb]
         x = t + R @ m.site_pos[info.site]
+        site_axes = _c33(R @ _quat_mat(m.site_quat[info.site]))
         if lk < 0:
             site_world = _c3(x)
         else:
@@ -423,6 +427,7 @@ def _read_chain(info: pmjx.MJXModel) -> ChainModel:
         ctrl_range=ranges(m.actuator_ctrllimited[a_of] & clamp_ctrl, m.actuator_ctrlrange[a_of]),
         force_range=ranges(m.actuator_forcelimited[a_of], m.actuator_forcerange[a_of]),
         qfrc_range=ranges(m.jnt_actfrclimited, m.jnt_actfrcrange),
+        site_axes=site_axes,
     )
 
 
@@ -617,6 +622,13 @@ def _rnea(chain: ChainModel, p, X, inertias, qd):
     return tau
 
 
+def _world_axes(X, link, A):
+    """Axes A (3 × 3, columns) given in link ``link``'s frame, in world coordinates."""
+    for k in reversed(range(link + 1)):
+        A = _mm(X[k][0], A)
+    return A
+
+
 def _world_position(chain: ChainModel, X, link, x):
     """A point x (3,) of link ``link``'s frame in world coordinates."""
     for k in reversed(range(link + 1)):
@@ -732,7 +744,21 @@ def _plant(chain: ChainModel, name: str) -> Plant:
         qdd = solve_spd(M, joint_force(p, u) - c_g - friction(p, qd))
         return J.stack(qdd) if arr else qdd
 
-    fk, ik = None, None
+    fk, ik, rot = None, None, None
+    if info.kinematics is None and chain.site_axes is not None:
+        axes = [list(r) for r in chain.site_axes]
+
+        def rot(q):
+            """The end-effector site's axes (3, 3) (columns, world coordinates) at q (n,): its
+            frame from the same link transforms as the position."""
+            q = jnp.asarray(q)
+            if chain.site is None:
+                A = axes
+            else:
+                A = _world_axes(_joint_transforms(chain, J.split(q, n)), chain.site[0], axes)
+            zero = jnp.zeros_like(q[0])
+            return jnp.stack([jnp.stack([zero + x for x in row]) for row in A])
+
     if info.kinematics is not None:
         fk = pmjx.KINEMATICS[info.kinematics].forward_kinematics
         ik = pmjx.KINEMATICS[info.kinematics].inverse_kinematics
@@ -767,4 +793,5 @@ def _plant(chain: ChainModel, name: str) -> Plant:
         bias_fn=bias,
         acceleration_fn=acceleration,
         per_joint=True,
+        site_rotation=rot,
     )
