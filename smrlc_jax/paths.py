@@ -15,6 +15,12 @@ so q̇_d and q̈_d are those of the robot's joint motion. Between rows the end e
 forward kinematics of the joint spline, not a Cartesian spline: give rows densely where the path
 curves.
 
+With orientations (rows t, x, y, z, qw, qx, qy, qz: a unit quaternion per row, normalised when
+read), for plants of six or more joints with a ``site_rotation``: each quaternion becomes the
+rotation matrix R_d, and the IK (``dls_pose_ik``) drives the 6-vector residual
+[p − FK(q) (m); w · log(R_d R(q)ᵀ) (rad, scaled by ``orientation_weight`` w in m/rad)] to zero,
+the rotation vector of R_d R(q)ᵀ taken on rotation matrices (a quaternion's sign plays no part).
+
 Every check of the data is a ``ConfigError`` naming the file and, where there is one, the line,
 column, joint and time, raised before any simulation.
 """
@@ -61,6 +67,16 @@ IK_FIRST_ITERATIONS = 200
 """DLS iterations at the first row (started from the analytic IK or ``q0``) and at the first row
 of every later chunk."""
 
+ORIENTATION_WEIGHT = 0.1
+"""Default ``orientation_weight`` w (m/rad): the orientation error enters the IK residual as
+w · e (e in rad), so 1 rad of tool rotation weighs as much as 0.1 m of tool displacement."""
+
+IK_TOL_RAD = 1e-6
+"""Default ``ik_tol_rad`` (rad): the largest orientation residual |log(R_d R(q)ᵀ)| accepted."""
+
+QUAT_MIN_NORM = 1e-6
+"""A quaternion row with norm below this is refused (it names no orientation)."""
+
 IK_CHUNK = 128
 """Rows per call of the compiled IK (the last chunk padded with its last row): one compilation
 per plant, whatever the number of rows."""
@@ -70,11 +86,13 @@ CLOSE_CHOICES = ("exact", "blend")
 _COMMON_KEYS = {"file", "sha256", "T", "close", "blend", "close_tol", "v_max", "a_max"}
 KEYS = {
     "joint_csv": _COMMON_KEYS,
-    "cartesian_csv": _COMMON_KEYS | {"q0", "ik_tol", "sigma_min"},
+    "cartesian_csv": _COMMON_KEYS
+    | {"q0", "ik_tol", "sigma_min", "orientation_weight", "ik_tol_rad"},
 }
 """The [trajectory] keys of each kind (besides ``kind``)."""
 
 _CARTESIAN = ("x", "y", "z")
+_QUATERNION = ("qw", "qx", "qy", "qz")
 _ORIENTATION = {"qw", "qx", "qy", "qz", "roll", "pitch", "yaw", "rx", "ry", "rz", "ox", "oy", "oz"}
 
 
@@ -319,19 +337,40 @@ def joint_columns(header, plant, label: str) -> list[int]:
     )
 
 
-def cartesian_columns(header, plant, m: int, label: str) -> list[int]:
-    """Indices of t and the m position columns (x, y[, z])."""
+def cartesian_columns(header, plant, m: int, label: str) -> tuple[list[int], list[int] | None]:
+    """Indices of t and the m position columns (x, y[, z]), and of the quaternion columns
+    (qw, qx, qy, qz) when the header has orientation columns (else None)."""
     coords = list(_CARTESIAN[:m])
     want = f"t,{','.join(coords)}"
     orient = [h for h in header if h.lower() in _ORIENTATION]
+    quat = None
     if orient:
-        why = (
-            f"orientations need a robot with six or more joints, plant {plant.name!r} has "
-            f"{plant.n_dof}"
-            if plant.n_dof < 6
-            else "orientations are not supported yet"
-        )
-        raise ConfigError(f"{label}: column(s) {','.join(orient)}: {why}; give positions ({want})")
+        can = plant.n_dof >= 6 and m == 3 and getattr(plant, "site_rotation", None) is not None
+        if not can:
+            why = (
+                f"orientations need a robot with six or more joints, plant {plant.name!r} has "
+                f"{plant.n_dof}"
+                if plant.n_dof < 6
+                else f"plant {plant.name!r} has no orientation kinematics (site_rotation; the "
+                "chain plant of a MuJoCo model gives it)"
+            )
+            raise ConfigError(
+                f"{label}: column(s) {','.join(orient)}: {why}; give positions ({want})"
+            )
+        other = [h for h in orient if h not in _QUATERNION]
+        if other:
+            raise ConfigError(
+                f"{label}: column(s) {','.join(other)}: orientations are read as a unit "
+                f"quaternion; give {want},{','.join(_QUATERNION)} (scalar first)"
+            )
+        gone = [c for c in _QUATERNION if c not in header]
+        if gone:
+            raise ConfigError(
+                f"{label}: missing column(s) {','.join(gone)} of the quaternion; give "
+                f"{want},{','.join(_QUATERNION)} (or positions alone, {want})"
+            )
+        quat = [header.index(c) for c in _QUATERNION]
+        coords += list(_QUATERNION)
     missing = [c for c in ["t", *coords] if c not in header]
     extra = [h for h in header if h not in ["t", *coords]]
     if missing or extra:
@@ -348,9 +387,9 @@ def cartesian_columns(header, plant, m: int, label: str) -> list[int]:
                     else []
                 )
             )
-            + f"; give {want}"
+            + f"; give {want}" + (f",{','.join(_QUATERNION)}" if quat else "")
         )
-    return [header.index(c) for c in ["t", *coords]]
+    return [header.index(c) for c in ["t", *coords[:m]]], quat
 
 
 def check_times(t, lines, label: str) -> None:
@@ -423,6 +462,86 @@ def close_rows(t, y, *, T, close, blend, tol, columns, units, label):
             "(a periodic spline)"
         )
     return t, y, gap
+
+
+def quaternion_matrices(quat, lines, label: str) -> np.ndarray:
+    """Rotation matrices (R, 3, 3) of the quaternion rows quat (R, 4) = (w, x, y, z), each
+    normalised first; a row of norm below ``QUAT_MIN_NORM`` is a ``ConfigError`` with its line."""
+    quat = np.asarray(quat, np.float64)
+    norm = np.linalg.norm(quat, axis=1)
+    bad = np.flatnonzero(~(norm >= QUAT_MIN_NORM))
+    if bad.size:
+        i = int(bad[0])
+        raise ConfigError(
+            f"{label}: line {lines[i]}: the quaternion (qw, qx, qy, qz) = "
+            f"({', '.join(_fmt(x) for x in quat[i])}) has norm {_fmt(norm[i])}: give a unit "
+            "quaternion (the tool's orientation)"
+        )
+    w, x, y, z = (quat / norm[:, None]).T
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        axis=-2,
+    )
+
+
+def rotation_vector(R, xp=np):
+    """The rotation vector (…, 3) rad of rotation matrices R (…, 3, 3): axis times angle θ in
+    [0, π], from θ = atan2(|v|, (tr R − 1)/2) and v = vee((R − Rᵀ)/2) = sin θ · axis (exact to
+    rounding for θ up to a few rad; the axis is ill-conditioned only near θ = π). xp: np or
+    jnp."""
+    v = 0.5 * xp.stack(
+        [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]],
+        axis=-1,
+    )
+    s = xp.linalg.norm(v, axis=-1)
+    c = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0)
+    theta = xp.arctan2(s, c)
+    safe = xp.where(s > 1e-300, s, 1.0)
+    return v * xp.where(s > 1e-300, theta / safe, 1.0)[..., None]
+
+
+def rotation_exp(w) -> np.ndarray:
+    """exp([w]×) (3, 3) of a rotation vector w (3,) rad (Rodrigues' formula)."""
+    w = np.asarray(w, np.float64)
+    theta = float(np.linalg.norm(w))
+    if theta == 0:
+        return np.eye(3)
+    k = w / theta
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + math.sin(theta) * K + (1 - math.cos(theta)) * (K @ K)
+
+
+def close_rotations(t, R, *, T, close, blend, tol, label):
+    """The orientation rows as one closed period, the way ``close_rows`` closes the positions:
+    (R (K+1, 3, 3) with the last equal to the first, the closing gap angle in rad or None).
+
+    t: the rows' times (R,) s; R (R, 3, 3). With T longer than the span the first orientation is
+    repeated at T; else the gap g = log(R_0 R_lastᵀ) must be within ``tol`` (rad) for
+    ``close = "exact"``, or is taken out by R_i ← exp(s_i g) R_i with s_i the blend's smooth step."""
+    t = np.asarray(t, np.float64) - t[0]
+    R = np.array(R, np.float64)
+    span = float(t[-1])
+    if T is not None and T > span * (1 + 1e-9):
+        return np.concatenate([R, R[:1]], axis=0), None
+    g = rotation_vector(R[0] @ R[-1].T)
+    angle = float(np.linalg.norm(g))
+    if close == "exact":
+        if angle > tol:
+            raise ConfigError(
+                f"{label}: the last row's orientation does not repeat the first (they differ by "
+                f"{_fmt(angle)} rad; close_tol = {_fmt(tol)}): end on the first row's "
+                'quaternion, give close = "blend", or give T (the period)'
+            )
+    else:
+        start = (1 - blend) * span
+        s = smoothstep((t - start) / (blend * span))
+        R = np.stack([rotation_exp(si * g) @ Ri for si, Ri in zip(s, R, strict=True)])
+    R[-1] = R[0]
+    return R, angle
 
 
 def check_limits(path: JointSpline, plant, v_max, a_max, t0: float = 0.0) -> None:
@@ -525,6 +644,103 @@ def cartesian_to_joints(plant, t, p, lines, *, q0, ik_tol, sigma_min, label):
     return q, float(np.max(res)), float(np.min(sig))
 
 
+@functools.partial(jax.jit, static_argnames=("fk", "rot", "iterations", "first_iterations"))
+def dls_pose_ik(fk, rot, points, rotations, q_first, q_rest, damping, weight,
+                iterations=IK_ITERATIONS, first_iterations=IK_FIRST_ITERATIONS):  # fmt: skip
+    """Joints along a path of poses by damped least squares, warm-started row to row.
+
+    fk: q (n,) ↦ position (3,) m; rot: q ↦ the end-effector axes R(q) (3, 3) in world
+    coordinates; points: (R, 3) m; rotations: (R, 3, 3) the wanted axes R_d; q_first, q_rest,
+    damping λ (m): as for ``dls_ik``; weight: w (m/rad). The residual is the 6-vector
+    r = [p − FK(q); w e], e = log(R_d R(q)ᵀ) the rotation vector (rad), and the Jacobian
+    J = [∂FK/∂q; w J_ω] (6, n), J_ω's column k the angular velocity vee(∂R/∂q_k R(q)ᵀ) (rad per
+    unit of joint k), both by ``jax.jacfwd``: q ← q + Jᵀ (J Jᵀ + λ² I)⁻¹ r (to first order a joint
+    step Δq turns R by J_ω Δq, and e shrinks by that), with the null-space step N (q_rest − q)
+    when n > 6. Returns (q (R, n), position residual |p − FK(q)| (R,) m, orientation residual
+    |e| (R,) rad, smallest singular value of J (R,), m/rad for revolute joints)."""
+    jac_p, jac_r = jax.jacfwd(fk), jax.jacfwd(rot)
+    n, m = q_first.shape[0], 6
+
+    def linear(q, p, Rd):
+        R = rot(q)
+        S = jnp.einsum("ijk,lj->kil", jac_r(q), R)  # S_k = ∂R/∂q_k Rᵀ, skew: [ω_k]×
+        Jw = jnp.stack([S[:, 2, 1], S[:, 0, 2], S[:, 1, 0]])
+        e = rotation_vector(Rd @ R.T, jnp)
+        dp = p - fk(q)
+        return jnp.concatenate([jac_p(q), weight * Jw]), jnp.concatenate([dp, weight * e]), dp, e
+
+    def solve(q, p, Rd, n_it):
+        def it(q, _):
+            J, r, _, _ = linear(q, p, Rd)
+            A = J @ J.T + damping**2 * jnp.eye(m, dtype=J.dtype)
+            step = J.T @ jnp.linalg.solve(A, r)
+            if n > m:  # the null space: the last n − m right singular vectors
+                V0 = jnp.linalg.svd(J, full_matrices=True)[2][m:]
+                step = step + V0.T @ (V0 @ (q_rest - q))
+            return q + step, None
+
+        return jax.lax.scan(it, q, None, length=n_it)[0]
+
+    q0 = solve(q_first, points[0], rotations[0], first_iterations)
+
+    def row(q_prev, pR):
+        p, Rd = pR
+        q = solve(q_prev, p, Rd, iterations)
+        J, _, dp, e = linear(q, p, Rd)
+        sv = jnp.linalg.svd(J, compute_uv=False)
+        return q, (q, jnp.linalg.norm(dp), jnp.linalg.norm(e), sv[-1])
+
+    return jax.lax.scan(row, q0, (points, rotations))[1]
+
+
+def pose_to_joints(plant, t, p, R, lines, *, q0, ik_tol, ik_tol_rad, sigma_min, weight, label):
+    """(q (R, n), max position residual m, max orientation residual rad, min singular value) of
+    the poses p (R, 3), R (R, 3, 3) by ``dls_pose_ik``; the first row out of tolerance or near a
+    singularity is a ``ConfigError`` with its time and line."""
+    rows = p.shape[0]
+    fill = -rows % IK_CHUNK
+    pad_p = np.concatenate([p, np.repeat(p[-1:], fill, axis=0)])  # whole chunks
+    pad_R = np.concatenate([R, np.repeat(R[-1:], fill, axis=0)])
+    parts = []
+    with jax.enable_x64(True):
+        q_prev = jnp.asarray(q0, jnp.float64)
+        q_rest = q_prev
+        for k in range(0, pad_p.shape[0], IK_CHUNK):
+            sl = slice(k, k + IK_CHUNK)
+            parts.append(
+                dls_pose_ik(
+                    plant.forward_kinematics, plant.site_rotation,
+                    jnp.asarray(pad_p[sl], jnp.float64), jnp.asarray(pad_R[sl], jnp.float64),
+                    q_prev, q_rest, IK_DAMPING, weight,
+                )  # fmt: skip
+            )
+            q_prev = parts[-1][0][-1]
+        q, res, res_r, sig = (
+            np.concatenate([np.asarray(x[i]) for x in parts])[:rows] for i in range(4)
+        )
+    out = (~np.isfinite(res)) | (res > ik_tol)
+    out_r = (~np.isfinite(res_r)) | (res_r > ik_tol_rad)
+    near = (~np.isfinite(sig)) | (sig < sigma_min)
+    bad = np.flatnonzero(out | out_r | near)
+    if bad.size:
+        i = int(bad[0])
+        coords = ", ".join(_fmt(x) for x in p[i])
+        where = f"the pose at ({coords}) m, t = {_fmt(t[i])} s (line {lines[i]})"
+        hint = "if the pose is within reach, give rows closer together or a better q0"
+        if out[i] or out_r[i]:
+            raise ConfigError(
+                f"{label}: {where} is outside the workspace of plant {plant.name!r}: the inverse "
+                f"kinematics leaves a residual of {_fmt(res[i])} m and {_fmt(res_r[i])} rad "
+                f"(ik_tol = {_fmt(ik_tol)} m, ik_tol_rad = {_fmt(ik_tol_rad)} rad; {hint})"
+            )
+        raise ConfigError(
+            f"{label}: {where} is near a singularity of plant {plant.name!r}: the 6 × "
+            f"{plant.n_dof} Jacobian's smallest singular value is {_fmt(sig[i])} "
+            f"(sigma_min = {_fmt(sigma_min)}, orientation rows weighted by orientation_weight)"
+        )
+    return q, float(np.max(res)), float(np.max(res_r)), float(np.min(sig))
+
+
 # --- [trajectory] → path ----------------------------------------------------------------------
 
 
@@ -576,6 +792,14 @@ def from_table(kind: str, table: dict, plant, base_dir) -> tuple[JointSpline, di
             )
         ik_tol = number("[trajectory].ik_tol", table.get("ik_tol", IK_TOL), positive=True)
         sigma_min = number("[trajectory].sigma_min", table.get("sigma_min", SIGMA_MIN), nonneg=True)
+        weight = number(
+            "[trajectory].orientation_weight",
+            table.get("orientation_weight", ORIENTATION_WEIGHT),
+            positive=True,
+        )
+        ik_tol_rad = number(
+            "[trajectory].ik_tol_rad", table.get("ik_tol_rad", IK_TOL_RAD), positive=True
+        )
         q0 = table.get("q0")
         if q0 is not None:
             if not isinstance(q0, list) or len(q0) != plant.n_dof:
@@ -603,8 +827,14 @@ def from_table(kind: str, table: dict, plant, base_dir) -> tuple[JointSpline, di
         with jax.enable_x64(True):
             q_any = jax.ShapeDtypeStruct((plant.n_dof,), jnp.float64)
             m = jax.eval_shape(plant.forward_kinematics, q_any).shape[0]  # coordinates of FK
-        cols = cartesian_columns(header, plant, m, label)
+        cols, quat = cartesian_columns(header, plant, m, label)
         col_names, units = list(_CARTESIAN[:m]), ["m"] * m
+        given = [k for k in ("orientation_weight", "ik_tol_rad") if k in table]
+        if quat is None and given:
+            raise ConfigError(
+                f"[trajectory].{given[0]} is only for rows with orientations: {label} has no "
+                f"quaternion columns ({','.join(_QUATERNION)}); add them or remove {given[0]}"
+            )
     t, y = values[:, cols[0]], values[:, cols[1:]]
     check_times(t, lines, label)
     t_c, y_c, gap = close_rows(
@@ -614,14 +844,33 @@ def from_table(kind: str, table: dict, plant, base_dir) -> tuple[JointSpline, di
             "waypoints": int(t_c.shape[0] - 1), "T": float(t_c[-1]), "close": close}  # fmt: skip
     if gap is not None:
         info["closing_gap"] = dict(zip(col_names, gap.tolist(), strict=True))
+    R_c = None
+    if kind == "cartesian_csv" and quat is not None:
+        R_c, angle = close_rotations(
+            t, quaternion_matrices(values[:, quat], lines, label), T=T, close=close,
+            blend=blend, tol=tol, label=label,
+        )  # fmt: skip
+        if angle is not None:
+            info["closing_gap"]["orientation_rad"] = angle
     if kind == "cartesian_csv":
         # every row of the period and the first again at T, warm-started from the last: the
         # joints must close as the points do (the same point after one period, the same q)
         rows_lines = lines[: t_c.shape[0] - 1] + [lines[-1] if gap is not None else lines[0]]
-        q, res, sig = cartesian_to_joints(
-            plant, t_c + t[0], y_c, rows_lines, q0=q0, ik_tol=ik_tol, sigma_min=sigma_min,
-            label=label,
-        )  # fmt: skip
+        if R_c is None:
+            q, res, sig = cartesian_to_joints(
+                plant, t_c + t[0], y_c, rows_lines, q0=q0, ik_tol=ik_tol, sigma_min=sigma_min,
+                label=label,
+            )  # fmt: skip
+        else:
+            if q0 is None:  # the analytic IK of the first position (checked above: one exists)
+                with jax.enable_x64(True):
+                    start = plant.inverse_kinematics(jnp.asarray(y_c[0], jnp.float64))
+                    start = [float(x) for x in np.asarray(start)]
+            q, res, res_rad, sig = pose_to_joints(
+                plant, t_c + t[0], y_c, R_c, rows_lines, q0=start if q0 is None else q0,
+                ik_tol=ik_tol, ik_tol_rad=ik_tol_rad, sigma_min=sigma_min, weight=weight,
+                label=label,
+            )  # fmt: skip
         jgap = q[-1] - q[0]
         j = int(np.argmax(np.abs(jgap)))
         if abs(jgap[j]) > max(tol, 1e-6):
@@ -632,6 +881,9 @@ def from_table(kind: str, table: dict, plant, base_dir) -> tuple[JointSpline, di
                 "whose joints return to their start"
             )
         info["ik_max_residual_m"] = res
+        if R_c is not None:
+            info["ik_max_orientation_residual_rad"] = res_rad
+            info["orientation_weight"] = weight
         info["ik_min_singular_value"] = sig
         y_c = np.concatenate([q[:-1], q[:1]], axis=0)
     path = spline_path(t_c, y_c)
@@ -649,6 +901,8 @@ def from_table(kind: str, table: dict, plant, base_dir) -> tuple[JointSpline, di
             resolved[key] = lim.tolist()
     if kind == "cartesian_csv":
         resolved.update(ik_tol=ik_tol, sigma_min=sigma_min, **({"q0": q0} if q0 else {}))
+        if R_c is not None:
+            resolved.update(orientation_weight=weight, ik_tol_rad=ik_tol_rad)
     return path, resolved
 
 
@@ -665,6 +919,10 @@ def summary(info: dict) -> str:
         f"waypoints over T = {info.get('T', '?')} s, {how}"
     )
     res, sig = info.get("ik_max_residual_m"), info.get("ik_min_singular_value")
+    res_rad = info.get("ik_max_orientation_residual_rad")
     if isinstance(res, float) and isinstance(sig, float):
-        out += f"; IK residual ≤ {res:.2g} m, smallest singular value {_fmt(sig)}"
+        out += f"; IK residual ≤ {res:.2g} m"
+        if isinstance(res_rad, float):
+            out += f" and {res_rad:.2g} rad"
+        out += f", smallest singular value {_fmt(sig)}"
     return out

@@ -758,7 +758,7 @@ def _plant(m: mujoco.MjModel, info: MJXModel, name: str) -> Plant:
         force = d.qfrc_actuator + d.qfrc_passive - d.qfrc_bias - coulomb
         return solve_spd(mjx.full_m(mx, d), force).astype(q.dtype)
 
-    fk, ik = None, None
+    fk, ik, rot = None, None, None
     if info.kinematics is not None:
         fk = KINEMATICS[info.kinematics].forward_kinematics
         ik = KINEMATICS[info.kinematics].inverse_kinematics
@@ -769,6 +769,12 @@ def _plant(m: mujoco.MjModel, info: MJXModel, name: str) -> Plant:
             """End-effector site position (3,) in m (MJX forward kinematics)."""
             mx, dx = device(q.dtype)
             return mjx.kinematics(mx, dx.replace(qpos=q)).site_xpos[site].astype(q.dtype)
+
+        def rot(q):
+            """End-effector site axes (3, 3) (columns, world coordinates; MJX's site_xmat)."""
+            mx, dx = device(q.dtype)
+            xmat = mjx.kinematics(mx, dx.replace(qpos=q)).site_xmat[site]
+            return jnp.reshape(xmat, (3, 3)).astype(q.dtype)
 
     return Plant(
         name=name,
@@ -784,6 +790,7 @@ def _plant(m: mujoco.MjModel, info: MJXModel, name: str) -> Plant:
         bias_fn=bias,
         acceleration_fn=acceleration,
         cpu_compiler_options=CPU_COMPILER_OPTIONS,
+        site_rotation=rot,
     )
 
 
