@@ -359,7 +359,9 @@ def test_cli_bad_csv_exits_2_and_writes_nothing(tmp_path, capsys):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["rtz_taught_csv", "rtz_figure_eight_csv", "ur5_circle_csv"])
+@pytest.mark.parametrize(
+    "name", ["rtz_taught_csv", "rtz_figure_eight_csv", "ur5_circle_csv", "ur5_circle_pose_csv"]
+)
 def test_shipped_example_runs_and_the_error_falls(tmp_path, name, capsys):
     """``smrlc simulate`` on the shipped configs (3 periods): the end-effector error falls period
     to period, and the record carries what reading the data found."""
@@ -382,6 +384,9 @@ def test_shipped_example_runs_and_the_error_falls(tmp_path, name, capsys):
     )
     if rec["config"]["trajectory"]["kind"] == "cartesian_csv":
         assert rec["trajectory"]["ik_max_residual_m"] < 1e-9
+    if name.endswith("pose_csv"):
+        assert rec["trajectory"]["ik_max_orientation_residual_rad"] < 1e-9
+        assert rec["config"]["trajectory"]["orientation_weight"] == 0.1
     assert main(["show", str(out)]) == 0
     assert f"path: {name.replace('_csv', '')}.csv, " in capsys.readouterr().out
 
