@@ -160,6 +160,27 @@ def test_quaternions_rotation_vectors_and_their_inverses():
     np.testing.assert_allclose(back, w, atol=1e-12)
 
 
+def test_close_rotations_exact_blend_and_T():
+    """A last orientation 0.05 rad off the first: refused with close = "exact", blended into the
+    first over the window (rows before it unchanged, the blend a rotation about the gap's axis)
+    with close = "blend"; with a longer T the first orientation is repeated at T."""
+    t = np.linspace(0.0, 2.0, 21)
+    g = np.array([0.03, -0.04, 0.0])  # |g| = 0.05 rad
+    R = np.stack([paths.rotation_exp([0.0, 0.0, 0.3 * np.sin(np.pi * x)]) for x in t])
+    R[-1] = paths.rotation_exp(-g) @ R[0]  # so that log(R_0 R_lastᵀ) = g
+    kw = dict(blend=0.25, tol=1e-6, label="c")
+    with pytest.raises(ConfigError, match=r"differ by 0.05 rad; close_tol = 1e-06"):
+        paths.close_rotations(t, R, T=None, close="exact", **kw)
+    Rb, angle = paths.close_rotations(t, R, T=None, close="blend", **kw)
+    assert abs(angle - 0.05) < 1e-14 and np.array_equal(Rb[-1], Rb[0])
+    np.testing.assert_array_equal(Rb[:16], R[:16])  # the window is t > 1.5 s
+    s = paths.smoothstep((t[16:-1] - 1.5) / 0.5)
+    turn = paths.rotation_vector(np.einsum("rij,rkj->rik", Rb[16:-1], R[16:-1]))
+    np.testing.assert_allclose(turn, s[:, None] * g, atol=1e-15)
+    RT, gap = paths.close_rotations(t, R, T=3.0, close="exact", **kw)
+    assert gap is None and RT.shape == (22, 3, 3) and np.array_equal(RT[-1], R[0])
+
+
 # --- the IK on poses from known joints ----------------------------------------------------------
 
 
@@ -187,6 +208,16 @@ def test_pose_ik_recovers_known_joints(tmp_path):
         paths.pose_to_joints(
             _Arm6, t, far, R, list(range(2, 2 + len(t))), q0=Q_START + 0.05, ik_tol=1e-9,
             ik_tol_rad=1e-9, sigma_min=0.01, weight=0.1, label="c",
+        )  # fmt: skip
+    # the wrist 2 mrad from straight (axes 4 and 6 nearly aligned): refused as near a singularity
+    q_s = q.copy()
+    q_s[:, 4] = 0.002
+    p_s, R_s = _poses(_fk6, _rot6, q_s)
+    with pytest.raises(ConfigError, match=r"t = 0 s \(line 2\) is near a singularity of plant "
+                       r"'arm6': the 6 × 6 Jacobian's smallest singular value is 0.000125"):  # fmt: skip
+        paths.pose_to_joints(
+            _Arm6, t, p_s, R_s, list(range(2, 2 + len(t))), q0=q_s[0] + 0.01, ik_tol=1e-6,
+            ik_tol_rad=1e-5, sigma_min=0.01, weight=0.1, label="c",
         )  # fmt: skip
     _check_pose_file(tmp_path, t, q, p, R)
 
