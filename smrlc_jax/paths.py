@@ -544,9 +544,11 @@ def close_rotations(t, R, *, T, close, blend, tol, label):
     return R, angle
 
 
-def check_limits(path: JointSpline, plant, v_max, a_max, t0: float = 0.0) -> None:
+def check_limits(path: JointSpline, plant, v_max, a_max, t0: float = 0.0,
+                 v_from_model: bool = False) -> None:  # fmt: skip
     """Refuse a spline whose peak |q̇_d| or |q̈_d| exceeds the per-joint limits (when given);
-    t0: the file's first time (messages give times as in the file)."""
+    t0: the file's first time (messages give times as in the file); v_from_model: v_max is the
+    model's own velocity limit (the message says so)."""
     v_pk, v_t, a_pk, a_t = path.extremes()
     names, units = plant.joint_names, plant.joint_units
     for what, pk, tt, lim, sym, unit in (
@@ -558,10 +560,14 @@ def check_limits(path: JointSpline, plant, v_max, a_max, t0: float = 0.0) -> Non
         ratio = pk / lim
         j = int(np.argmax(ratio))
         if ratio[j] > 1:
+            model = what == "v_max" and v_from_model
             raise ConfigError(
                 f"[trajectory].{what}: joint {names[j]} reaches |{sym}| = {_fmt(pk[j])} "
                 f"{units[j]}{unit} at t = {_fmt(tt[j] + t0)} s, above its limit {_fmt(lim[j])} "
-                f"{units[j]}{unit}; slow the path (a longer period) or raise {what}"
+                f"{units[j]}{unit}"
+                + (" (the model's velocity limit)" if model else "")
+                + "; slow the path (a longer period) or "
+                + (f"set {what} to override the model's limit" if model else f"raise {what}")
             )
 
 
@@ -784,6 +790,10 @@ def from_table(kind: str, table: dict, plant, base_dir) -> tuple[JointSpline, di
     T = number("[trajectory].T", table["T"], positive=True) if "T" in table else None
     v_max = _limits("v_max", table.get("v_max"), plant)
     a_max = _limits("a_max", table.get("a_max"), plant)
+    model_v = getattr(plant, "velocity_limit", None)  # Plant.velocity_limit (duck-typed plants: none)
+    v_from_model = v_max is None and model_v is not None
+    if v_from_model:  # the model's own speed limits (a URDF's), unless [trajectory].v_max is given
+        v_max = np.asarray(model_v, np.float64)
     if kind == "cartesian_csv":
         if plant.forward_kinematics is None:
             raise ConfigError(
@@ -887,7 +897,9 @@ def from_table(kind: str, table: dict, plant, base_dir) -> tuple[JointSpline, di
         info["ik_min_singular_value"] = sig
         y_c = np.concatenate([q[:-1], q[:1]], axis=0)
     path = spline_path(t_c, y_c)
-    check_limits(path, plant, v_max, a_max, t0=float(t[0]))
+    check_limits(path, plant, v_max, a_max, t0=float(t[0]), v_from_model=v_from_model)
+    if v_from_model:
+        info["velocity_limit_from_model"] = v_max.tolist()
     v_pk, _, a_pk, _ = path.extremes()
     info["peak_speed"] = dict(zip(plant.joint_names, v_pk.tolist(), strict=True))
     info["peak_acceleration"] = dict(zip(plant.joint_names, a_pk.tolist(), strict=True))
@@ -896,7 +908,7 @@ def from_table(kind: str, table: dict, plant, base_dir) -> tuple[JointSpline, di
     if close == "blend":
         resolved["blend"] = blend
     resolved["close_tol"] = tol
-    for key, lim in (("v_max", v_max), ("a_max", a_max)):
+    for key, lim in (("v_max", None if v_from_model else v_max), ("a_max", a_max)):
         if lim is not None:
             resolved[key] = lim.tolist()
     if kind == "cartesian_csv":

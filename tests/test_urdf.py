@@ -475,3 +475,34 @@ def test_ur5_dynamics_match_pinocchio_float64():
             rel = np.max(np.abs(got - want[k])) / np.max(np.abs(want[k]))
             worst[k] = max(worst.get(k, 0.0), rel)
     assert all(v < PIN_RTOL for v in worst.values()), worst
+
+
+def test_urdf_velocity_limits_bound_paths_from_data(tmp_path):
+    """A URDF's <limit velocity> (which MuJoCo's compiled model drops) is the plant's
+    velocity_limit, on the MJX and the chain plant alike, and the default speed limit of a path
+    from data: a path too fast for it is refused naming the model's limit; v_max overrides."""
+    from smrlc_jax import paths
+    from smrlc_jax.plants.chain import make_chain_plant
+    from smrlc_jax.validate import ConfigError
+
+    want = (3.15, 3.15, 3.15, 3.2, 3.2, 3.2)  # data/models/ur5.urdf
+    assert _ur5().velocity_limit == want
+    plant = make_chain_plant(UR5, actuators="motors")
+    assert plant.velocity_limit == want
+    t = np.linspace(0.0, 2.0, 17)
+    q = 0.6 * np.sin(2 * np.pi * t / 2.0)[:, None] * np.ones(6)  # peak 0.6·π ≈ 1.9 rad/s
+    slow = _csv_rows(tmp_path / "slow.csv", plant.joint_names, t, q)
+    spline, resolved = paths.from_table("joint_csv", {"file": slow.name}, plant, tmp_path)
+    assert "v_max" not in resolved  # the model's limit is not written into the config
+    assert dict(spline.info)["velocity_limit_from_model"] == list(want)
+    fast = _csv_rows(tmp_path / "fast.csv", plant.joint_names, t, 3 * q)  # ≈ 5.7 rad/s
+    with pytest.raises(ConfigError, match=r"above its limit 3\.15 rad/s \(the model.s velocity limit\); slow the path"):
+        paths.from_table("joint_csv", {"file": fast.name}, plant, tmp_path)
+    paths.from_table("joint_csv", {"file": fast.name, "v_max": 10.0}, plant, tmp_path)
+
+
+def _csv_rows(file, names, t, q):
+    rows = ["t," + ",".join(names)]
+    rows += [",".join(repr(float(x)) for x in (ti, *qi)) for ti, qi in zip(t, q, strict=True)]
+    file.write_text("\n".join(rows) + "\n")
+    return file

@@ -49,6 +49,8 @@ class Plant:
     site_rotation(q) -> (3, 3) the end-effector frame's axes in world coordinates (its columns;
     dimensionless), the orientation that goes with forward_kinematics' position (or None; Cartesian
     paths with orientations need it, ``smrlc_jax.paths``).
+    velocity_limit: the model's |q̇| limit per joint (rad/s or m/s; a URDF's ``<limit velocity>``),
+    the default speed limit of paths from data (``smrlc_jax.paths``), or None.
     cpu_compiler_options: XLA options, as (name, value) pairs, for compiling this plant's
     programs on the CPU (``smrlc_jax.compile_options``; the MJX plants name some).
     per_joint: the functions also take ``Joints`` (``smrlc_jax.joints``): q, q̇, u and the
@@ -72,6 +74,7 @@ class Plant:
     cpu_compiler_options: tuple[tuple[str, object], ...] = ()
     per_joint: bool = False
     site_rotation: Callable | None = None
+    velocity_limit: tuple[float, ...] | None = None
 
     @property
     def n_dof(self) -> int:

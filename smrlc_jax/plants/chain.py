@@ -794,4 +794,5 @@ def _plant(chain: ChainModel, name: str) -> Plant:
         acceleration_fn=acceleration,
         per_joint=True,
         site_rotation=rot,
+        velocity_limit=info.velocity_limit,
     )

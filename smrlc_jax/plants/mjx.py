@@ -143,7 +143,9 @@ class MJXModel:
     inverse (u[joint_of_actuator] is MuJoCo's ctrl); site: the end-effector site id or −1;
     notes: what ``actuators="motors"`` or the URDF import changed or assumed, one line each;
     effort_limit (n,): the model's torque (N·m) or force (N) limit per joint, in joint order, where
-    ``actuators="motors"`` found one for every joint (else None).
+    ``actuators="motors"`` found one for every joint (else None); velocity_limit (n,): a URDF's
+    ``<limit velocity>`` per joint (rad/s or m/s) where every joint has one (MuJoCo's compiled
+    model keeps none), else None.
     """
 
     mj_model: mujoco.MjModel
@@ -160,6 +162,7 @@ class MJXModel:
     has_constraints: bool
     notes: tuple[str, ...] = ()
     effort_limit: tuple[float, ...] | None = None
+    velocity_limit: tuple[float, ...] | None = None
 
 
 _DESCRIPTIONS: dict[Plant, MJXModel] = {}
@@ -255,6 +258,27 @@ def _read(model) -> tuple[str, str | None]:
         raise MJCFError(f"{kind} file {str(p)!r} cannot be read: {err}") from None
 
 
+def urdf_velocity_limits(text: str, joint_names) -> tuple[float, ...] | None:
+    """The ``<limit velocity="...">`` of each named joint of a URDF (rad/s or m/s), in the given
+    order; None unless every joint has a positive one."""
+    try:
+        root = ET.fromstring(text)
+    except ET.ParseError:
+        return None
+    found = {}
+    for joint in root.iter("joint"):
+        lim = joint.find("limit")
+        if lim is not None and lim.get("velocity") is not None:
+            try:
+                found[joint.get("name")] = float(lim.get("velocity"))
+            except ValueError:
+                continue
+    vals = [found.get(n) for n in joint_names]
+    if any(v is None or not v > 0 for v in vals):
+        return None
+    return tuple(vals)
+
+
 def _is_urdf(text: str) -> bool:
     """Whether the XML's root element is a URDF ``<robot>`` (malformed XML: False, MuJoCo's
     parser then says what is wrong)."""
@@ -290,7 +314,10 @@ def _build(text, where, kinematics, end_effector, allow_constraints, actuators, 
             )
         raise MJCFError(f"{label} is not a valid MuJoCo model: {msg}{hint}") from None
     info = _inspect(m, label, where, text, kinematics, end_effector, allow_constraints, actuators)
-    info = dataclasses.replace(info, notes=tuple(notes), effort_limit=effort)
+    velocity = urdf_velocity_limits(text, info.joint_names) if urdf else None
+    info = dataclasses.replace(
+        info, notes=tuple(notes), effort_limit=effort, velocity_limit=velocity
+    )
     model_name = bytes(m.names).split(b"\0")[0].decode() or "model"  # <mujoco model="...">
     plant = _plant(m, info, name or f"mjx:{model_name}")
     _DESCRIPTIONS[plant] = info
@@ -791,6 +818,7 @@ def _plant(m: mujoco.MjModel, info: MJXModel, name: str) -> Plant:
         acceleration_fn=acceleration,
         cpu_compiler_options=CPU_COMPILER_OPTIONS,
         site_rotation=rot,
+        velocity_limit=info.velocity_limit,
     )
 
 
