@@ -156,10 +156,11 @@ def _moment(command: str, run: _Run, out: Path, i: int) -> None:
         run.wait_for(state.is_file, "the first step's state")
     elif command == "sweep":
         run.wait_for(lambda: any("compiled in" in ln for ln in run.out), "the compile")
-    else:
-        time.sleep(5.0)
+    else:  # reproduce: its programs load from the session's compilation cache after the first
+        # try, and the whole run then takes about 7 s: the moments must fall well inside it
+        time.sleep(1.5)
     if kind == 2:
-        time.sleep(1.0 + 0.25 * i)
+        time.sleep(1.0 + 0.25 * i if command == "tune" or command == "sweep" else 0.5 + 0.1 * i)
 
 
 @pytest.mark.slow

@@ -349,7 +349,8 @@ def _tiny_ur5(tmp_path, **sections) -> Path:
 
 
 @pytest.mark.slow
-def test_cli_simulate_on_the_ur5(tmp_path, capsys):
+def test_cli_simulate_on_the_ur5(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(pmjx, "_NOTED", set())  # the notes print once per plant and process
     cfg = _tiny_ur5(tmp_path)
     out = tmp_path / "sim.json"
     assert (
