@@ -44,6 +44,7 @@ sys.path.insert(0, str(ROOT))
 
 import mujoco  # noqa: E402
 
+from benchmarks.bench_mjx import _timed  # noqa: E402
 from smrlc_jax import config  # noqa: E402
 from smrlc_jax.compile_options import plant_compiler_options  # noqa: E402
 from smrlc_jax.plants import mjx as pmjx  # noqa: E402
@@ -77,18 +78,6 @@ def _config(model: str, plant: str, dtype: str, period: float):
     lr["kernel_slope"] = slope
     lr.pop("kernel_span", None)
     return config.from_dict(raw, name=file, base_dir=EXPERIMENTS)
-
-
-def _timed(fn, args, repeats):
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t0
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return max(first - best, 0.0), best, out
 
 
 def closed_loop(cfg, batch, repeats, options="plant"):

@@ -18,16 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from smrlc_jax import joints as J
-from smrlc_jax.joints import (  # noqa: F401 - the small-vector algebra, also named here for plants
-    diag_like,
-    entry,
-    mat,
-    mat_like,
-    matvec,
-    solve_spd,
-    unrolled_sum,
-    vec,
-)
+from smrlc_jax.joints import entry, mat_like, matvec, solve_spd
 
 Params = Any
 

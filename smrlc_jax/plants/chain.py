@@ -55,8 +55,9 @@ import mujoco
 import numpy as np
 
 from smrlc_jax import joints as J
+from smrlc_jax.joints import solve_spd
 from smrlc_jax.plants import mjx as pmjx
-from smrlc_jax.plants.base import Plant, christoffel_coriolis, solve_spd, viscous_coulomb
+from smrlc_jax.plants.base import Plant, christoffel_coriolis, viscous_coulomb
 from smrlc_jax.plants.mjx import MJCFError, MJXParams
 
 __all__ = ["MJCFError", "MJXParams", "describe", "make_chain_plant", "plant_from_config"]
@@ -667,7 +668,7 @@ def _vector(entries, as_array: bool, ref):
 
 
 def _matrix(rows, as_array: bool):
-    """Rows of per-joint entries as a tuple of ``Joints`` rows (``base.mat_like``) or an (n, n)
+    """Rows of per-joint entries as a tuple of ``Joints`` rows (``joints.mat_like``) or an (n, n)
     array."""
     if as_array:
         return jnp.stack([J.stack(J.Joints(r)) for r in rows], axis=-2)

@@ -82,8 +82,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from smrlc_jax.joints import solve_spd
 from smrlc_jax.plants import planar2, rtz
-from smrlc_jax.plants.base import Plant, christoffel_coriolis, solve_spd, viscous_coulomb
+from smrlc_jax.plants.base import Plant, christoffel_coriolis, viscous_coulomb
 
 # mujoco.mjx prints a line on import when the optional Warp backend is absent; we use only the
 # JAX implementation, so that line is noise on a CLI's stdout.

@@ -12,11 +12,10 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from smrlc_jax.joints import like, tied
+from smrlc_jax.joints import like, mat_like, tied
 from smrlc_jax.plants.base import (
     Plant,
     lagrangian_plant,
-    mat_like,
     matrix_bias,
     viscous_coulomb,
     with_derivatives_of,

@@ -14,12 +14,10 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from smrlc_jax.joints import is_joints, like, tied
+from smrlc_jax.joints import diag_like, is_joints, like, mat_like, tied
 from smrlc_jax.plants.base import (
     Plant,
-    diag_like,
     lagrangian_plant,
-    mat_like,
     matrix_bias,
     viscous_coulomb,
     with_derivatives_of,
