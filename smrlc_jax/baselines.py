@@ -1,4 +1,4 @@
-"""Baselines for ``smrlc tune`` beside the random search (``tune.random_search``): CMA-ES
+"""Baselines for ``smrlc tune``: the random search (``random_search``), CMA-ES
 (the ``cma`` package) and Bayesian optimisation (``optuna``'s TPE sampler), over the same θ.
 
 Every method searches the unconstrained vector θ of the tune's ``Parametrization`` (θ = 0 at
@@ -114,7 +114,7 @@ class _Objective:
         self.exp = problem.eval_exp(problem.train_exp.periods)
         self.call = tune._training_loss_call
         self.callback = callback
-        self.best = (math.inf, self.x0)
+        self.best = (math.inf, self.theta0)
         self.history: list[dict] = []
 
     def names(self) -> list[str]:
@@ -122,14 +122,18 @@ class _Objective:
         return [f"{k}[{j}]" for k in sorted(self.theta0) for j in range(self.theta0[k].size)]
 
     def __call__(self, x, **extra) -> float:
-        ts = time.perf_counter()
+        """The loss at a flat θ (float64 from the optimiser, cast to θ's dtype)."""
         x = np.asarray(x, np.float64)
-        theta = self.unravel(jnp.asarray(x, self.dtype))
+        return self.evaluate(self.unravel(jnp.asarray(x, self.dtype)), **extra)
+
+    def evaluate(self, theta: dict, **extra) -> float:
+        """The loss at θ (the parametrisation's pytree), with its history entry."""
+        ts = time.perf_counter()
         loss = self.call(
             self.problem, self.exp, self.problem.param.to_gains(theta, self.problem.gains)
         )
         if math.isfinite(loss) and loss < self.best[0]:
-            self.best = (loss, x)
+            self.best = (loss, theta)
         entry = {
             "evaluation": len(self.history),
             "loss": loss if math.isfinite(loss) else None,
@@ -145,8 +149,7 @@ class _Objective:
     def result(self, t0: float):
         from smrlc_jax.tune import SearchResult
 
-        theta = self.unravel(jnp.asarray(self.best[1], self.dtype))
-        gains = self.problem.param.to_gains(theta, self.problem.gains)
+        gains = self.problem.param.to_gains(self.best[1], self.problem.gains)
         gains = Gains(*(np.asarray(g, np.float64) for g in gains))
         return SearchResult(gains, self.best[0], self.history, time.perf_counter() - t0)
 
@@ -159,6 +162,34 @@ def _check(evaluations: int, radius: float) -> None:
 
 
 # --- the methods -----------------------------------------------------------------------------
+
+
+def random_search(
+    problem,
+    *,
+    evaluations: int,
+    radius: float = 0.5,
+    seed: int = 0,
+    callback: Callable[[dict], None] | None = None,
+):
+    """Random search over the same parametrisation: θ = θ0 + radius·z, z ~ N(0, I), keeping the
+    best; candidate 0 is θ0 itself. Each candidate costs one forward pass of the loss over the
+    training batch with the user's own law (no surrogate is needed without gradients), on the
+    training horizon (``train_periods``); returns ``tune.SearchResult``."""
+    _check(evaluations, radius)
+    t0 = time.perf_counter()
+    f = _Objective(problem, callback)
+    rng = np.random.default_rng(seed)
+    for i in range(evaluations):
+        theta = f.theta0
+        if i > 0:
+            theta = {
+                k: v + jnp.asarray(radius * rng.standard_normal(v.shape), v.dtype)
+                for k, v in f.theta0.items()
+            }
+        f.evaluate(theta)
+    return f.result(t0)
+
 
 
 def cmaes_search(
@@ -248,8 +279,6 @@ def bo_search(
 
 def search(method: str, problem, *, evaluations: int, radius: float, seed: int, callback=None):
     """The baseline ``method`` (one of ``METHODS``) at ``evaluations`` forward passes;
-    ``random`` is ``tune.random_search`` with ``seed`` as it is (its results unchanged)."""
-    from smrlc_jax import tune
-
-    fn = {"random": tune.random_search, "cmaes": cmaes_search, "bo": bo_search}[method]
+    ``random`` is ``random_search`` with ``seed`` as it is (its results unchanged)."""
+    fn = {"random": random_search, "cmaes": cmaes_search, "bo": bo_search}[method]
     return fn(problem, evaluations=evaluations, radius=radius, seed=seed, callback=callback)

@@ -1541,7 +1541,7 @@ def unpack_state(arrays, theta0: dict, opt_state0) -> tuple[LoopState, dict]:
     return ls, thetas
 
 
-# --- the baseline ----------------------------------------------------------------------------
+# --- the baselines' result (the searches: smrlc_jax.baselines) -------------------------------
 
 
 class SearchResult(NamedTuple):
@@ -1550,51 +1550,3 @@ class SearchResult(NamedTuple):
     history: list  # one dict per candidate: loss, best so far
     wall_s: float
 
-
-def random_search(
-    problem: Problem,
-    *,
-    evaluations: int,
-    radius: float = 0.5,
-    seed: int = 0,
-    callback: Callable[[dict], None] | None = None,
-) -> SearchResult:
-    """Random search over the same parametrisation: θ = θ0 + radius·z, z ~ N(0, I), keeping the
-    best; candidate 0 is θ0 itself. Each candidate costs one forward pass of the loss over the
-    training batch with the user's own law (no surrogate is needed without gradients), on the
-    training horizon (``train_periods``)."""
-    if evaluations < 1:
-        raise ValueError(f"evaluations = {evaluations}: give at least 1")
-    if not (math.isfinite(radius) and radius > 0):
-        raise ValueError(f"radius = {radius} must be finite and > 0 (in θ units)")
-    theta0 = problem.theta0()
-    exp = problem.eval_exp(problem.train_exp.periods)
-    rng = np.random.default_rng(seed)
-    best = (math.inf, theta0)
-    history = []
-    t0 = time.perf_counter()
-    for i in range(evaluations):
-        ts = time.perf_counter()
-        if i == 0:
-            theta = theta0
-        else:
-            theta = {
-                k: v + jnp.asarray(radius * rng.standard_normal(v.shape), v.dtype)
-                for k, v in theta0.items()
-            }
-        gains = problem.param.to_gains(theta, problem.gains)
-        loss = _training_loss_call(problem, exp, gains)
-        if math.isfinite(loss) and loss < best[0]:
-            best = (loss, theta)
-        entry = {
-            "evaluation": i,
-            "loss": loss if math.isfinite(loss) else None,
-            "best": best[0] if math.isfinite(best[0]) else None,
-            "wall_s": time.perf_counter() - ts,
-        }
-        history.append(entry)
-        if callback is not None:
-            callback(entry)
-    gains = problem.param.to_gains(best[1], problem.gains)
-    gains = Gains(*(np.asarray(g, np.float64) for g in gains))
-    return SearchResult(gains, best[0], history, time.perf_counter() - t0)
