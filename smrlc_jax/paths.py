@@ -790,10 +790,9 @@ def from_table(kind: str, table: dict, plant, base_dir) -> tuple[JointSpline, di
     T = number("[trajectory].T", table["T"], positive=True) if "T" in table else None
     v_max = _limits("v_max", table.get("v_max"), plant)
     a_max = _limits("a_max", table.get("a_max"), plant)
-    model_v = getattr(plant, "velocity_limit", None)  # Plant.velocity_limit (duck-typed plants: none)
-    v_from_model = v_max is None and model_v is not None
+    v_from_model = v_max is None and plant.velocity_limit is not None
     if v_from_model:  # the model's own speed limits (a URDF's), unless [trajectory].v_max is given
-        v_max = np.asarray(model_v, np.float64)
+        v_max = np.asarray(plant.velocity_limit, np.float64)
     if kind == "cartesian_csv":
         if plant.forward_kinematics is None:
             raise ConfigError(

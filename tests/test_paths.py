@@ -223,6 +223,7 @@ def _planar3(q):
 class _Planar3:
     name, n_dof, joint_names, joint_units = "planar3", 3, ("q1", "q2", "q3"), ("rad",) * 3
     forward_kinematics, inverse_kinematics = staticmethod(_planar3), None
+    velocity_limit = None
 
 
 def test_redundant_ik_takes_the_solution_nearest_q0_and_closes():

@@ -69,7 +69,7 @@ class _Arm6:
     name, n_dof = "arm6", 6
     joint_names, joint_units = tuple(f"q{i + 1}" for i in range(6)), ("rad",) * 6
     forward_kinematics, site_rotation = staticmethod(_fk6), staticmethod(_rot6)
-    inverse_kinematics = None
+    inverse_kinematics = velocity_limit = None
 
 
 class _Arm7(_Arm6):
